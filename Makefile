@@ -1,0 +1,32 @@
+# Two commands do all the set-up on a fresh machine with only python3:
+#   make demo   - the main job
+#   make test   - the test suite
+# Both create .venv and install the project on first use.
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed-stamp
+OUT    := out
+
+.PHONY: demo test bench scenarios clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[test]'
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(PY) -m sim.demo --out $(OUT)
+
+scenarios: $(STAMP)
+	$(VENV)/bin/depth-sim scenario --all --out $(OUT)
+
+test: $(STAMP)
+	$(PY) -m pytest -q
+
+bench: $(STAMP)
+	$(PY) bench/run.py --out $(OUT)/bench
+
+clean:
+	rm -rf $(OUT) .pytest_cache

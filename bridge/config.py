@@ -1,0 +1,204 @@
+"""TOML configuration: a schema as data, checked in one place.
+
+A bad file is refused at start with the file, the key, the value and what
+is allowed.  Both the daemon and the simulator read their files through
+this module, so one vehicle file means the same thing to both.
+"""
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable
+
+REQUIRED = object()
+REPO_ROOT = Path(__file__).resolve().parent.parent
+CONFIG_DIR = REPO_ROOT / "config"
+
+
+class ConfigError(ValueError):
+    """A configuration problem, with the place it was found."""
+
+
+@dataclass(frozen=True)
+class Key:
+    name: str
+    type: type | tuple[type, ...]
+    default: Any = REQUIRED
+    min: float | None = None
+    max: float | None = None
+    choices: tuple | None = None
+    doc: str = ""
+    nullable: bool = False
+    item_type: type | None = None      # for lists
+
+    def allowed(self) -> str:
+        if self.choices is not None:
+            return "one of " + ", ".join(repr(c) for c in self.choices)
+        tname = _type_name(self.type)
+        if self.item_type is not None:
+            tname = f"a list of {_type_name(self.item_type)}"
+        if self.min is not None and self.max is not None:
+            return f"{tname} in [{self.min:g}, {self.max:g}]"
+        if self.min is not None:
+            return f"{tname} >= {self.min:g}"
+        if self.max is not None:
+            return f"{tname} <= {self.max:g}"
+        return tname
+
+
+@dataclass(frozen=True)
+class Section:
+    name: str
+    keys: tuple[Key, ...]
+    required: bool = False
+    doc: str = ""
+
+    def key(self, name: str) -> Key:
+        for k in self.keys:
+            if k.name == name:
+                return k
+        raise KeyError(name)
+
+
+def _type_name(t) -> str:
+    if isinstance(t, tuple):
+        return " or ".join(_type_name(x) for x in t)
+    return {float: "a number", int: "an integer", str: "a string", bool: "true or false",
+            list: "a list"}.get(t, t.__name__)
+
+
+def _check_value(where: str, k: Key, value: Any) -> Any:
+    def bad(problem: str) -> ConfigError:
+        return ConfigError(f"{where}{k.name} = {value!r}: {problem}; allowed: {k.allowed()}")
+
+    if value is None or (k.nullable and value == "auto"):
+        if k.nullable:
+            return None
+        raise bad("a value is required")
+    want = k.type if isinstance(k.type, tuple) else (k.type,)
+    # TOML integers are accepted where a float is wanted; bools never pass as numbers.
+    if isinstance(value, bool) and bool not in want:
+        raise bad("wrong type")
+    if float in want and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    if not isinstance(value, want):
+        raise bad("wrong type")
+    if isinstance(value, float) and not math.isfinite(value):
+        raise bad("not a finite number")
+    if k.choices is not None and value not in k.choices:
+        raise bad("not an allowed choice")
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        if k.min is not None and value < k.min:
+            raise bad("below the minimum")
+        if k.max is not None and value > k.max:
+            raise bad("above the maximum")
+    if isinstance(value, list) and k.item_type is not None:
+        for i, item in enumerate(value):
+            if isinstance(item, bool) or not isinstance(item, k.item_type):
+                raise bad(f"item {i} is not {_type_name(k.item_type)}")
+            if k.min is not None and item < k.min or k.max is not None and item > k.max:
+                raise bad(f"item {i} out of range")
+    return value
+
+
+def validate(data: dict, schema: Iterable[Section], source: str) -> dict[str, dict[str, Any]]:
+    """Check a parsed TOML document against the schema and fill in defaults."""
+    sections = {s.name: s for s in schema}
+    out: dict[str, dict[str, Any]] = {}
+    for name in data:
+        if name not in sections:
+            raise ConfigError(f"{source}: unknown section [{name}]; known sections: "
+                              + ", ".join(f"[{n}]" for n in sections))
+        if not isinstance(data[name], dict):
+            raise ConfigError(f"{source}: {name} must be a section [{name}], got {data[name]!r}")
+    for name, sec in sections.items():
+        given = data.get(name)
+        if given is None and sec.required:
+            raise ConfigError(f"{source}: missing required section [{name}]")
+        given = given or {}
+        where = f"{source}: [{name}] "
+        known = {k.name for k in sec.keys}
+        for key in given:
+            if key not in known:
+                raise ConfigError(f"{where}unknown key {key!r}; known keys: " + ", ".join(sorted(known)))
+        vals: dict[str, Any] = {}
+        for k in sec.keys:
+            if k.name in given:
+                vals[k.name] = _check_value(where, k, given[k.name])
+            elif k.default is REQUIRED:
+                if name not in data and not sec.required:
+                    vals[k.name] = None
+                    continue
+                raise ConfigError(f"{where}missing required key {k.name!r} ({k.allowed()})")
+            else:
+                vals[k.name] = k.default
+        out[name] = vals
+    return out
+
+
+def load_toml(path: str | Path) -> dict:
+    p = Path(path)
+    try:
+        with p.open("rb") as f:
+            return tomllib.load(f)
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: no such config file") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{p}: is a directory, not a config file") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{p}: not valid TOML: {e}") from None
+
+
+def load(path: str | Path, schema: Iterable[Section]) -> dict[str, dict[str, Any]]:
+    return validate(load_toml(path), schema, str(path))
+
+
+# --- the sections shared by the daemon and the simulator --------------------
+
+CONTROLLER = Section("controller", (
+    Key("g_m_s2", float, 9.81, 9.0, 10.0, doc="gravity in the design (Table 1)"),
+    Key("k_tank_1_s", float, 8e-3, 1e-5, 1.0, doc="inverse time constant of the tank model C1 (Table 1)"),
+    Key("tau_f_s", float, 80.8725, 0.1, 1e5, doc="complementary split time constant (Table 1)"),
+    Key("k_pi", float, 0.1201, 1e-6, 1e3, doc="PI gain K_PI, N per (m s) (Table 1)"),
+    Key("tau_pi_s", float, 30.0, 0.01, 1e5, doc="PI zero time constant (Table 1)"),
+    Key("aw_pole_1_s", float, 0.3, 1e-3, 100.0, doc="pole of A(s) and B(s), eq. (26)"),
+    Key("force_limit_n", float, None, 0.01, 1e4, nullable=True,
+        doc="PI saturation; omitted or \"auto\": the actuators' force authority"),
+    Key("rate_hz", float, 10.0, 1.0, 1000.0, doc="control rate"),
+    Key("allocation", str, "complementary", choices=("complementary", "thrusters-only")),
+))
+
+ACTUATORS = Section("actuators", (
+    Key("alpha1_kg_s", float, 1e-4, 1e-7, 1.0, doc="ballast flow per command unit, eq. (29)"),
+    Key("alpha2_n", float, 0.343, 1e-4, 100.0, doc="thrust per PWM percent, eq. (30)"),
+    Key("pwm_step_pct", int, 10, 1, 100),
+    Key("pwm_max_pct", int, 100, 1, 100),
+))
+
+
+def controller_params(cfg: dict[str, dict[str, Any]]):
+    """ControllerParams from the [controller] and [actuators] sections."""
+    from controller.design import ControllerParams
+    c, a = cfg["controller"], cfg["actuators"]
+    if a["pwm_max_pct"] % a["pwm_step_pct"]:
+        raise ConfigError(f"[actuators] pwm_max_pct = {a['pwm_max_pct']} is not a multiple of "
+                          f"pwm_step_pct = {a['pwm_step_pct']}")
+    return ControllerParams(
+        g_m_s2=c["g_m_s2"], k_tank_1_s=c["k_tank_1_s"], tau_f_s=c["tau_f_s"], k_pi=c["k_pi"],
+        tau_pi_s=c["tau_pi_s"], aw_pole_1_s=c["aw_pole_1_s"], alpha1_kg_s=a["alpha1_kg_s"],
+        alpha2_n=a["alpha2_n"], pwm_step_pct=a["pwm_step_pct"], pwm_max_pct=a["pwm_max_pct"],
+        force_limit_n=c["force_limit_n"], rate_hz=c["rate_hz"], allocation=c["allocation"],
+    )
+
+
+def check_design(cfg: dict, source: str):
+    """Build the controller's design and refuse it, naming the file, if it is not sound."""
+    from controller.design import ComplementaryError, make_discrete
+    params = controller_params(cfg)
+    try:
+        make_discrete(params)
+    except ComplementaryError as e:
+        raise ConfigError(f"{source}: [controller] {e}") from None
+    return params

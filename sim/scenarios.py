@@ -1,0 +1,88 @@
+"""The paper's three simulations (section 5), run offline: plant + controller, no I/O."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from controller.complementary import ComplementaryController
+from controller.design import ControllerParams
+from controller.profiles import constant, paper_profile
+from .metrics import TRACE_FIELDS, figures
+from .plant import HeavePlant, PlantState, VehicleParams
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    description: str
+    duration_s: float
+    initial_depth_m: float
+    net_buoyancy_kg: float
+    allocation: str
+    setpoint: Callable[[float], float]
+
+
+SCENARIOS: dict[str, Scenario] = {
+    s.name: s for s in (
+        Scenario("paper-neutral", "neutral vehicle, paper profile, complementary controller",
+                 300.0, 5.0, 0.0, "complementary", paper_profile),
+        Scenario("paper-thrusters-only", "neutral vehicle, paper profile, all force on the thrusters",
+                 300.0, 5.0, 0.0, "thrusters-only", paper_profile),
+        Scenario("paper-trim", "5 g positively buoyant, from the surface to 5 m, 2000 s",
+                 2000.0, 0.0, 0.005, "complementary", constant(5.0)),
+    )
+}
+
+
+@dataclass
+class RunResult:
+    scenario: str
+    trace: dict[str, np.ndarray]
+    figures: dict[str, float]
+    vehicle: VehicleParams
+    controller: ControllerParams
+
+
+def run(scn: Scenario, vp: VehicleParams, cp: ControllerParams, substeps: int = 5,
+        duration_s: float | None = None) -> RunResult:
+    """Fly a scenario: at each tick read the depth, step the controller, hold the command."""
+    vp = vp.with_(net_buoyancy_kg=scn.net_buoyancy_kg)
+    cp = cp.with_(allocation=scn.allocation)
+    ctrl = ComplementaryController(cp)
+    plant = HeavePlant(vp, PlantState(depth_m=scn.initial_depth_m), substeps=substeps)
+    dt = 1.0 / cp.rate_hz
+    n = int(round((duration_s or scn.duration_s) * cp.rate_hz))
+    rows = {k: [0.0] * n for k in TRACE_FIELDS}
+    t_, zd_, z_, w_, m_ = rows["t_s"], rows["setpoint_m"], rows["depth_m"], rows["heave_m_s"], rows["tank_kg"]
+    uc_, u1_, u2_, b_, p_, s_ = (rows["u_c_n"], rows["u1_kg_s"], rows["u2_n"], rows["ballast_cmd"],
+                                 rows["pwm_cmd"], rows["saturated"])
+    st = plant.state
+    sp = scn.setpoint
+    step = ctrl.step
+    advance = plant.advance
+    for i in range(n):
+        t = i * dt
+        zd = sp(t)
+        out = step(zd, st.depth_m)
+        t_[i], zd_[i], z_[i], w_[i], m_[i] = t, zd, st.depth_m, st.heave_m_s, st.tank_kg
+        uc_[i], u1_[i], u2_[i], b_[i], p_[i], s_[i] = (out.u_c_n, out.u1_kg_s, out.u2_n,
+                                                        out.ballast_cmd, out.pwm_cmd, out.saturated)
+        advance(dt, out.ballast_cmd, out.pwm_cmd)
+    trace = {k: np.asarray(v) for k, v in rows.items()}
+    trace["ballast_cmd"] = trace["ballast_cmd"].astype(int)
+    trace["pwm_cmd"] = trace["pwm_cmd"].astype(int)
+    trace["saturated"] = trace["saturated"].astype(bool)
+    return RunResult(scn.name, trace, figures(trace, dt, vp.alpha2_n), vp, cp)
+
+
+def write_csv(result: RunResult, path) -> None:
+    tr = result.trace
+    with open(path, "w") as f:
+        f.write(",".join(TRACE_FIELDS) + "\n")
+        cols = [tr[k] for k in TRACE_FIELDS]
+        for row in zip(*cols):
+            f.write(",".join(
+                (str(int(v)) if isinstance(v, (np.integer, np.bool_)) else repr(float(v))) for v in row
+            ) + "\n")
