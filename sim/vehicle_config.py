@@ -30,7 +30,31 @@ DRAG = Section("drag", (
     Key("hull_length_m", float, 2.0, 0.1, 100.0),
 ))
 
-SCHEMA = (VEHICLE, TANK, DRAG, ACTUATORS, CONTROLLER)
+SITL = Section("sitl", (
+    Key("endpoint", str, "udpin:127.0.0.1:14551", doc="MAVLink endpoint of the simulated autopilot"),
+    Key("system_id", int, 1, 1, 255),
+    Key("component_id", int, 1, 0, 255),
+    Key("gcs_system_id", int, 255, 1, 255, doc="overrides honoured only from this sysid (ArduSub SYSID_MYGCS)"),
+    Key("sensor_rate_hz", float, 20.0, 0.1, 1000.0, doc="SCALED_PRESSURE2 and GLOBAL_POSITION_INT rate"),
+    Key("physics_rate_hz", float, 100.0, 1.0, 10000.0),
+    Key("noise_m", float, 0.0, 0.0, 10.0, doc="depth sensor noise, standard deviation"),
+    Key("resolution_m", float, 0.0, 0.0, 1.0, doc="depth sensor quantisation step (0: none)"),
+    Key("delay_s", float, 0.0, 0.0, 10.0, doc="depth sensor delay"),
+    Key("surface_pressure_hpa", float, 1013.25, 800.0, 1200.0),
+    Key("thruster_channels", list, [3], 1, 18, item_type=int, doc="RC channels driving the vertical jets"),
+    Key("override_timeout_s", float, 3.0, 0.1, 60.0, doc="RC_OVERRIDE_TIME: neutral after this without an override"),
+    Key("valve_relay", int, 0, 0, 15, doc="DO_SET_RELAY instance of the inlet valve (inject)"),
+    Key("pump_relay", int, 1, 0, 15, doc="DO_SET_RELAY instance of the pump (eject)"),
+    Key("ballast_servo", int, 9, 1, 32, doc="DO_SET_SERVO output of the ballast, if driven as a servo"),
+    Key("servo_eject_us", int, 1100, 800, 2200),
+    Key("servo_stop_us", int, 1500, 800, 2200),
+    Key("servo_inject_us", int, 1900, 800, 2200),
+    Key("initial_depth_m", float, 0.0, 0.0, 1000.0),
+    Key("initial_tank_kg", float, 0.0, 0.0, 100.0),
+    Key("seed", int, 1, 0, 2**31),
+))
+
+SCHEMA = (VEHICLE, TANK, DRAG, ACTUATORS, CONTROLLER, SITL)
 DEFAULT_VEHICLE_FILE = CONFIG_DIR / "vehicle.toml"
 
 
@@ -49,12 +73,13 @@ def vehicle_params(cfg: dict[str, dict[str, Any]]) -> VehicleParams:
     )
 
 
-def load_vehicle(path: str | Path | None = None):
-    """(VehicleParams, ControllerParams) from a vehicle file, refused with the place if bad."""
+def load_vehicle(path: str | Path | None = None, with_sitl: bool = False):
+    """(VehicleParams, ControllerParams[, sitl section]) from a vehicle file, refused with the place if bad."""
     path = Path(path) if path else DEFAULT_VEHICLE_FILE
     cfg = load(path, SCHEMA)
     try:
         vp = vehicle_params(cfg)
     except ConfigError as e:
         raise ConfigError(f"{path}: {e}") from None
-    return vp, check_design(cfg, str(path))
+    cp = check_design(cfg, str(path))
+    return (vp, cp, cfg["sitl"]) if with_sitl else (vp, cp)

@@ -1,0 +1,326 @@
+"""depth-bridge: the fixed-rate loop that flies the depth.
+
+Each tick, on absolute deadlines of the monotonic clock (no drift):
+take the newest valid depth sample (none older than the timeout), update
+the failsafes, step the controller, send the quantised commands, record
+the tick.  Between ticks the MAVLink node handles what arrives.
+
+In lockstep mode (for deterministic SITL runs) a tick happens when the
+simulated vehicle delivers a new depth sample, and mission time is the
+tick count times the period.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import signal
+import statistics
+import time
+from collections import deque
+from dataclasses import replace
+
+from controller.complementary import ComplementaryController
+from .clock import Clock
+from .config import ConfigError, controller_params
+from .daemon_config import DaemonConfig
+from .depth import DepthValidator
+from .failsafe import Failsafes
+from .mavlink_link import mavlink
+from .mavlink_node import MavlinkNode
+from .params import BY_NAME, PARAMS, from_wire, to_wire
+from .setpoint import Setpoint
+
+log = logging.getLogger("depth-bridge")
+
+TRACE_COLUMNS = ("t_s", "setpoint_m", "depth_m", "heave_m_s", "tank_kg", "u_c_n", "u1_kg_s", "u2_n",
+                 "ballast_cmd", "pwm_cmd", "saturated", "failsafe", "sample_age_s", "lateness_s")
+FAILSAFE_CODES = {None: 0, "warn": 1, "neutral": 2, "surface": 3}
+
+
+class Daemon:
+    def __init__(self, cfg: DaemonConfig, *, speedup: float = 1.0, lockstep: bool = False,
+                 duration_s: float | None = None, trace_path: str | None = None):
+        self.cfg = cfg
+        self.clock = Clock(speedup)
+        self.lockstep = lockstep
+        self.duration_s = duration_s
+        self.period_s = 1.0 / cfg.controller.rate_hz
+        self.ctrl = ComplementaryController(cfg.controller)
+        self.setpoint = Setpoint(cfg)
+        d = cfg["depth"]
+        self.validator = DepthValidator(d["min_m"], d["max_m"], d["max_rate_m_s"], d["timeout_s"])
+        self.failsafes = Failsafes(cfg.failsafe)
+        self.node = MavlinkNode(cfg, self.validator, self.clock.now, lockstep=lockstep)
+        self.node.on_param_list = self.param_list
+        self.node.on_param_set = self.param_set
+        self.node.on_setpoint = self.external_setpoint
+        self.running = False
+        self.stop_reason = ""
+        # Loop statistics.
+        self.ticks = 0
+        self.overruns = 0
+        self.skipped_ticks = 0
+        self.stale_ticks = 0
+        self.lateness = deque(maxlen=100_000)
+        self.max_lateness_s = 0.0
+        self.last_out = None
+        self.last_cmd = (0, 0)
+        self._trace = open(trace_path, "w") if trace_path else None
+        if self._trace:
+            self._trace.write(",".join(TRACE_COLUMNS) + "\n")
+
+    # -- parameters ---------------------------------------------------------------
+    def param_list(self):
+        return [(p.name, to_wire(p, self.cfg[p.section][p.key])) for p in PARAMS]
+
+    def param_set(self, name: str, x: float) -> tuple[bool, str]:
+        p = BY_NAME.get(name)
+        if p is None:
+            return False, f"unknown param {name}"
+        try:
+            value = from_wire(p, x)
+        except ValueError as e:
+            log.warning("param %s refused: %s", name, e)
+            return False, str(e)
+        old = self.cfg[p.section][p.key]
+        self.cfg[p.section][p.key] = value
+        try:
+            self._apply_params(p.section)
+        except (ValueError, ConfigError) as e:
+            self.cfg[p.section][p.key] = old
+            log.warning("param %s = %g refused: %s", name, x, e)
+            return False, f"{name} refused: {e}"[:50]
+        log.info("param %s: %r -> %r", name, old, value)
+        return True, ""
+
+    def _apply_params(self, section: str) -> None:
+        if section in ("controller", "actuators"):
+            self.ctrl.retune(controller_params(self.cfg.raw))      # bumpless; raises if unsound
+        elif section == "failsafe" or section == "depth":
+            f, d = self.cfg["failsafe"], self.cfg["depth"]
+            self.failsafes.cfg = replace(self.failsafes.cfg, max_depth_m=f["max_depth_m"],
+                                         heartbeat_timeout_s=f["heartbeat_timeout_s"],
+                                         depth_timeout_s=d["timeout_s"])
+            self.validator.reseed_after_s = d["timeout_s"]
+        elif section == "setpoint":
+            sp = self.cfg["setpoint"]
+            if sp["min_m"] > sp["max_m"]:
+                raise ValueError("SP_MIN above SP_MAX")
+            self.setpoint.min_m, self.setpoint.max_m = sp["min_m"], sp["max_m"]
+            if self.setpoint.source in ("fixed", "mavlink"):
+                self.setpoint.external_m = self.setpoint.clamp(sp["depth_m"])
+
+    def external_setpoint(self, depth_m: float) -> None:
+        if self.setpoint.source != "mavlink":
+            self.node._bad("setpoint_not_accepted", "setpoint source is not mavlink")
+            return
+        z, clamped = self.setpoint.set_external(depth_m)
+        log.info("setpoint from MAVLink: %.2f m%s", z, f" (clamped from {depth_m:.2f})" if clamped else "")
+
+    # -- the loop ---------------------------------------------------------------------
+    def _stop(self, signum, frame) -> None:
+        self.running = False
+        self.stop_reason = signal.Signals(signum).name
+
+    def run(self) -> int:
+        signal.signal(signal.SIGINT, self._stop)
+        signal.signal(signal.SIGTERM, self._stop)
+        c = self.cfg
+        log.info("depth-bridge: %s at %g Hz, depth from %s, setpoint %s, ballast by %s, speedup %g%s",
+                 c.controller.allocation, c.controller.rate_hz, c["depth"]["source"], self.setpoint.source,
+                 c["ballast"]["method"], self.clock.speedup, ", lockstep" if self.lockstep else "")
+        self.running = True
+        self.clock.restart()
+        try:
+            self.node.heartbeat(mavlink.MAV_STATE_BOOT)
+            if self.lockstep:
+                self._run_lockstep()
+            else:
+                self._run_clocked()
+        finally:
+            self._safe_stop()
+        return 0
+
+    def _run_clocked(self) -> None:
+        clock, T = self.clock, self.period_s
+        k = 0
+        next_hb = 0.0
+        next_summary = self.cfg["log"]["summary_period_s"]
+        while self.running:
+            deadline = k * T
+            wait = clock.wall_until(deadline)
+            while wait > 0 and self.running:
+                self.node.poll(wait)
+                wait = clock.wall_until(deadline)
+            if not self.running:
+                break
+            now = clock.now()
+            late = now - deadline
+            if late > T:                       # missed one or more deadlines: count, skip, no burst
+                missed = int(late // T)
+                self.overruns += 1
+                self.skipped_ticks += missed
+                k += missed
+                deadline = k * T
+                late = now - deadline
+            self.tick(deadline, late)
+            k += 1
+            if now >= next_hb:
+                self.node.heartbeat(self._mav_state())
+                next_hb += 1.0
+            if now >= next_summary:
+                self.summary()
+                next_summary += self.cfg["log"]["summary_period_s"]
+            if self.duration_s is not None and deadline >= self.duration_s:
+                self.stop_reason = "duration reached"
+                break
+
+    def _run_lockstep(self) -> None:
+        T = self.period_s
+        k = 0
+        next_hb_wall = time.monotonic()
+        wall_timeout = self.cfg["depth"]["timeout_s"] / self.clock.speedup
+        next_summary = self.cfg["log"]["summary_period_s"]
+        while self.running:
+            t_wait_end = time.monotonic() + wall_timeout
+            self.node.fresh_sample = False
+            while self.running and not self.node.fresh_sample:
+                if time.monotonic() >= next_hb_wall:
+                    self.node.heartbeat(self._mav_state())
+                    next_hb_wall += 1.0
+                left = t_wait_end - time.monotonic()
+                if left <= 0:
+                    break
+                self.node.duplicate_sample = False
+                self.node.poll(min(left, 0.05))
+                if self.node.duplicate_sample and self.last_out is not None:
+                    self._send(*self.last_cmd, k * T, force_ballast=False)   # our command was lost: again
+            if not self.running:
+                break
+            t = k * T
+            self.tick(t, 0.0)
+            k += 1
+            if t >= next_summary:
+                self.summary()
+                next_summary += self.cfg["log"]["summary_period_s"]
+            if self.duration_s is not None and t >= self.duration_s:
+                self.stop_reason = "duration reached"
+                break
+
+    def tick(self, t_s: float, lateness_s: float) -> None:
+        self.ticks += 1
+        self.lateness.append(lateness_s)
+        if lateness_s > self.max_lateness_s:
+            self.max_lateness_s = lateness_s
+        sample = self.validator.latest
+        age = None if sample is None else t_s - sample.t_s
+        if self.lockstep:
+            hb_age = None if self.node.ap_heartbeat_wall is None else \
+                (time.monotonic() - self.node.ap_heartbeat_wall) * self.clock.speedup
+        else:
+            hb_age = None if self.node.ap_heartbeat_t is None else t_s - self.node.ap_heartbeat_t
+        if hb_age is None and t_s < self.cfg.failsafe.heartbeat_timeout_s:
+            hb_age = 0.0                       # grace at start: the autopilot may not have spoken yet
+        if age is None and t_s < self.cfg.failsafe.depth_timeout_s:
+            age_fs = 0.0
+        else:
+            age_fs = age
+        usable = sample is not None and age is not None and age <= self.cfg.failsafe.depth_timeout_s
+        depth = sample.depth_m if usable else None
+        for tr in self.failsafes.update(t_s, age_fs, depth, hb_age):
+            self._report_failsafe(tr)
+        action = self.failsafes.action()
+        zd = self.setpoint(t_s)
+        if not usable:
+            self.stale_ticks += 1
+        if action in ("neutral", "surface") or not usable:
+            if action == "surface":
+                ballast, pwm = -1, self.cfg["failsafe"]["surface_pwm_pct"]
+            else:
+                ballast, pwm = 0, 0
+            out = None
+            self.ctrl.reset()                 # no integrator wound up while not in control
+        else:
+            out = self.ctrl.step(zd, sample.depth_m)
+            ballast, pwm = out.ballast_cmd, out.pwm_cmd
+        self.last_out = out
+        self._send(ballast, pwm, t_s)
+        self.node.check_acks(t_s)
+        if self._trace:
+            self._write_trace(t_s, zd, depth, out, ballast, pwm, action, age, lateness_s)
+
+    def _send(self, ballast: int, pwm: int, t_s: float, force_ballast: bool = False) -> None:
+        self.last_cmd = (ballast, pwm)
+        self.node.send_thrusters(pwm)
+        self.node.send_ballast(ballast, t_s, force=force_ballast)
+
+    def _write_trace(self, t, zd, depth, out, ballast, pwm, action, age, late) -> None:
+        nan = math.nan
+        if out is None:
+            uc = u1 = u2 = nan
+            sat = 0
+        else:
+            uc, u1, u2, sat = out.u_c_n, out.u1_kg_s, out.u2_n, int(out.saturated)
+        self._trace.write(f"{t!r},{zd!r},{nan if depth is None else depth!r},nan,nan,{uc!r},{u1!r},{u2!r},"
+                          f"{ballast},{pwm},{sat},{FAILSAFE_CODES[action]},"
+                          f"{nan if age is None else age!r},{late!r}\n")
+
+    def _report_failsafe(self, tr) -> None:
+        if tr.entered:
+            action = self.failsafes._action_of(tr.cause)
+            text = f"FAILSAFE {tr.cause}: {action}"
+            log.warning("failsafe entered: %s, action %s (%s)", tr.cause, action, tr.detail)
+            self.node.statustext(mavlink.MAV_SEVERITY_CRITICAL, text)
+        else:
+            log.info("failsafe cleared: %s (%s)", tr.cause, tr.detail)
+            self.node.statustext(mavlink.MAV_SEVERITY_NOTICE, f"failsafe {tr.cause} cleared")
+
+    def _mav_state(self) -> int:
+        a = self.failsafes.action()
+        if a in ("neutral", "surface"):
+            return mavlink.MAV_STATE_CRITICAL
+        return mavlink.MAV_STATE_ACTIVE
+
+    def stats(self) -> dict:
+        lat = sorted(self.lateness)
+        n = len(lat)
+        return {
+            "ticks": self.ticks, "overruns": self.overruns, "skipped_ticks": self.skipped_ticks,
+            "stale_ticks": self.stale_ticks,
+            "lateness_median_s": lat[n // 2] if n else 0.0,
+            "lateness_p99_s": lat[min(n - 1, int(n * 0.99))] if n else 0.0,
+            "lateness_max_s": self.max_lateness_s,
+            "samples_accepted": self.validator.accepted,
+            "samples_rejected": dict(self.validator.rejected),
+            "failsafe_entries": dict(self.failsafes.entries),
+            "mavlink": dict(self.node.counters),
+        }
+
+    def summary(self) -> None:
+        s = self.stats()
+        lat = list(self.lateness)[-1000:]
+        med = statistics.median(lat) * 1e3 if lat else 0.0
+        sample = self.validator.latest
+        rej = sum(s["samples_rejected"].values())
+        b, p = self.last_cmd
+        log.info("t=%.0f s ticks %d overruns %d lateness med %.2f ms max %.2f ms | depth %s sp %.2f m | "
+                 "ballast %+d pwm %+d | samples ok %d rejected %d | failsafe %s",
+                 self.ticks * self.period_s, s["ticks"], s["overruns"], med, s["lateness_max_s"] * 1e3,
+                 f"{sample.depth_m:.2f} m" if sample else "none", self.setpoint(self.ticks * self.period_s),
+                 b, p, s["samples_accepted"], rej, self.failsafes.action() or "none")
+
+    def _safe_stop(self) -> None:
+        """Neutral thrusters and stopped ballast, sent more than once (UDP), on every exit path."""
+        try:
+            for _ in range(3):
+                self.node.send_thrusters(0)
+                self.node.send_ballast(0, math.inf, force=True)
+                time.sleep(0.01)
+            self.node.heartbeat(mavlink.MAV_STATE_POWEROFF)
+            self.node.statustext(mavlink.MAV_SEVERITY_NOTICE, "depth-bridge stopped: neutral")
+        except Exception as e:          # still exit: the vehicle's own override timeout is the backstop
+            log.error("could not send the neutral commands: %r", e)
+        log.info("stopped (%s): %s", self.stop_reason or "exit", self.stats())
+        if self._trace:
+            self._trace.close()
+        self.node.close()

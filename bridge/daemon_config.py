@@ -1,0 +1,105 @@
+"""The daemon's config file: sections, checks, and the parsed result."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from .config import ACTUATORS, CONFIG_DIR, CONTROLLER, ConfigError, Key, Section, check_design, load
+from .failsafe import ACTIONS, FailsafeConfig
+
+DEPTH_SOURCES = ("SCALED_PRESSURE2", "GLOBAL_POSITION_INT", "VFR_HUD")
+SETPOINT_SOURCES = ("fixed", "profile", "paper", "mavlink")
+
+MAVLINK = Section("mavlink", (
+    Key("endpoint", str, doc="link to the autopilot, e.g. udpout:127.0.0.1:14551"),
+    Key("gcs_endpoint", str, "", doc="optional second link for a ground station (\"\": none)"),
+    Key("system_id", int, 255, 1, 255, doc="ArduSub honours RC overrides only from SYSID_MYGCS (255)"),
+    Key("component_id", int, 191, 1, 255, doc="MAV_COMP_ID_ONBOARD_COMPUTER"),
+    Key("autopilot_system_id", int, 1, 1, 255),
+    Key("autopilot_component_id", int, 1, 0, 255),
+), required=True)
+
+DEPTH = Section("depth", (
+    Key("source", str, "SCALED_PRESSURE2", choices=DEPTH_SOURCES),
+    Key("system_id", int, 1, 1, 255, doc="sender of the depth messages"),
+    Key("component_id", int, 1, 0, 255),
+    Key("surface_pressure_hpa", float, 1013.25, 800.0, 1200.0),
+    Key("water_density_kg_m3", float, 1025.0, 990.0, 1050.0),
+    Key("g_m_s2", float, 9.81, 9.7, 9.9),
+    Key("min_m", float, -1.0, -100.0, 0.0, doc="valid range: lower end"),
+    Key("max_m", float, 1000.0, 0.1, 11000.0, doc="valid range: upper end"),
+    Key("max_rate_m_s", float, 3.0, 0.01, 100.0, doc="plausible rate of change"),
+    Key("timeout_s", float, 1.0, 0.05, 60.0, doc="a sample older than this is not used"),
+))
+
+SETPOINT = Section("setpoint", (
+    Key("source", str, "fixed", choices=SETPOINT_SOURCES),
+    Key("depth_m", float, 5.0, 0.0, 11000.0, doc="fixed setpoint, and the initial one for mavlink"),
+    Key("profile_file", str, "", doc="CSV time_s,depth_m for source = profile (relative to this file)"),
+    Key("min_m", float, 0.0, 0.0, 11000.0),
+    Key("max_m", float, 100.0, 0.0, 11000.0),
+))
+
+THRUSTERS = Section("thrusters", (
+    Key("channels", list, [3], 1, 18, item_type=int, doc="RC_CHANNELS_OVERRIDE channels of the vertical jets"),
+))
+
+BALLAST = Section("ballast", (
+    Key("method", str, "relay", choices=("relay", "servo")),
+    Key("valve_relay", int, 0, 0, 15),
+    Key("pump_relay", int, 1, 0, 15),
+    Key("servo", int, 9, 1, 32),
+    Key("servo_eject_us", int, 1100, 800, 2200),
+    Key("servo_stop_us", int, 1500, 800, 2200),
+    Key("servo_inject_us", int, 1900, 800, 2200),
+    Key("refresh_s", float, 1.0, 0.1, 60.0, doc="re-send the ballast state this often"),
+    Key("ack_timeout_s", float, 1.0, 0.05, 10.0),
+))
+
+FAILSAFE = Section("failsafe", (
+    Key("depth_action", str, "surface", choices=ACTIONS),
+    Key("max_depth_m", float, 100.0, 0.1, 11000.0),
+    Key("max_depth_hysteresis_m", float, 1.0, 0.0, 100.0),
+    Key("max_depth_action", str, "surface", choices=ACTIONS),
+    Key("heartbeat_timeout_s", float, 3.0, 0.5, 60.0),
+    Key("heartbeat_action", str, "neutral", choices=ACTIONS),
+    Key("recovery_s", float, 2.0, 0.0, 600.0, doc="a cause must stay clear this long"),
+    Key("surface_pwm_pct", int, 0, -100, 0, doc="thrust during 'surface' (0: neutral; negative is up)"),
+))
+
+LOG = Section("log", (
+    Key("summary_period_s", float, 10.0, 0.5, 3600.0),
+))
+
+SCHEMA = (MAVLINK, DEPTH, SETPOINT, THRUSTERS, BALLAST, FAILSAFE, LOG, CONTROLLER, ACTUATORS)
+DEFAULT_FILE = CONFIG_DIR / "bridge.toml"
+
+
+class DaemonConfig:
+    """The checked config: sections as dicts, plus the objects built from them."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        src = str(self.path)
+        self.raw: dict[str, dict[str, Any]] = load(self.path, SCHEMA)
+        self.controller = check_design(self.raw, src)
+        r = self.raw
+        sp = r["setpoint"]
+        if sp["min_m"] > sp["max_m"]:
+            raise ConfigError(f"{src}: [setpoint] min_m = {sp['min_m']} is above max_m = {sp['max_m']}")
+        if sp["source"] == "profile":
+            if not sp["profile_file"]:
+                raise ConfigError(f"{src}: [setpoint] profile_file is required when source = \"profile\"")
+            self.profile_path = (self.path.parent / sp["profile_file"]).resolve()
+        b = r["ballast"]
+        if b["method"] == "relay" and b["valve_relay"] == b["pump_relay"]:
+            raise ConfigError(f"{src}: [ballast] valve_relay and pump_relay are both {b['valve_relay']}")
+        f = r["failsafe"]
+        self.failsafe = FailsafeConfig(
+            depth_timeout_s=r["depth"]["timeout_s"], depth_action=f["depth_action"],
+            max_depth_m=f["max_depth_m"], max_depth_hysteresis_m=f["max_depth_hysteresis_m"],
+            max_depth_action=f["max_depth_action"], heartbeat_timeout_s=f["heartbeat_timeout_s"],
+            heartbeat_action=f["heartbeat_action"], recovery_s=f["recovery_s"])
+
+    def __getitem__(self, section: str) -> dict[str, Any]:
+        return self.raw[section]

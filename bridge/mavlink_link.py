@@ -1,0 +1,164 @@
+"""The MAVLink side shared by the daemon and the simulated vehicle.
+
+One piece of code encodes both ends of the link: how depth is carried
+(pressure in hPa, relative altitude in mm), how a thruster command maps to
+an RC override PWM, how the ballast maps to relays or a servo.  The
+mapping values come from config; this module holds only the conversions.
+
+Connections are pymavlink's own (``mavutil.mavlink_connection``), MAVLink 2.
+"""
+from __future__ import annotations
+
+import errno
+import math
+import os
+import socket
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
+
+mavlink = mavutil.mavlink
+
+PWM_NEUTRAL_US = 1500
+PWM_US_PER_PCT = 4              # 1500 +- 400 us for +-100 %
+RC_IGNORE = 65535               # channels 1-8: leave as is
+RC_CHANNELS = 18
+
+
+class EndpointError(ValueError):
+    """An endpoint that is malformed, unreachable or already in use."""
+
+
+# --- depth encodings ----------------------------------------------------------
+
+def pressure_to_depth_m(press_abs_hpa: float, surface_hpa: float, rho_kg_m3: float, g_m_s2: float) -> float:
+    """SCALED_PRESSURE2.press_abs (hPa) to depth (m, positive down)."""
+    return (press_abs_hpa - surface_hpa) * 100.0 / (rho_kg_m3 * g_m_s2)
+
+
+def depth_to_pressure_hpa(depth_m: float, surface_hpa: float, rho_kg_m3: float, g_m_s2: float) -> float:
+    return surface_hpa + depth_m * rho_kg_m3 * g_m_s2 / 100.0
+
+
+def relative_alt_to_depth_m(relative_alt_mm: int) -> float:
+    """GLOBAL_POSITION_INT.relative_alt is mm, up positive: negative below the surface."""
+    return -relative_alt_mm / 1000.0
+
+
+def depth_to_relative_alt_mm(depth_m: float) -> int:
+    return int(round(-depth_m * 1000.0))
+
+
+def vfr_alt_to_depth_m(alt_m: float) -> float:
+    """VFR_HUD.alt is metres above mean sea level: depth is its negative."""
+    return -alt_m
+
+
+# --- thrusters ------------------------------------------------------------------
+
+def pwm_pct_to_us(pct: int) -> int:
+    return PWM_NEUTRAL_US + PWM_US_PER_PCT * pct
+
+
+def us_to_pwm_pct(us: int) -> float:
+    return (us - PWM_NEUTRAL_US) / PWM_US_PER_PCT
+
+
+def override_channels(channels: list[int], pwm_us: int) -> list[int]:
+    """The 18 RC_CHANNELS_OVERRIDE fields: pwm on the given channels (1-based), the rest ignored."""
+    vals = [RC_IGNORE] * 8 + [0] * (RC_CHANNELS - 8)   # 9-18: 0 means ignore
+    for ch in channels:
+        vals[ch - 1] = pwm_us
+    return vals
+
+
+# --- ballast ----------------------------------------------------------------------
+
+def ballast_to_relays(cmd: int) -> tuple[int, int]:
+    """(valve, pump) relay states: +1 inject = valve open, -1 eject = pump on, 0 both off."""
+    return (1 if cmd > 0 else 0, 1 if cmd < 0 else 0)
+
+
+def relays_to_ballast(valve_on: bool, pump_on: bool) -> int:
+    if valve_on and not pump_on:
+        return 1
+    if pump_on and not valve_on:
+        return -1
+    return 0          # both off, or both on (conflicting: treated as stop)
+
+
+def ballast_to_servo_us(cmd: int, eject_us: int, stop_us: int, inject_us: int) -> int:
+    return inject_us if cmd > 0 else eject_us if cmd < 0 else stop_us
+
+
+def servo_us_to_ballast(us: int, eject_us: int, stop_us: int, inject_us: int) -> int:
+    """The nearest of the three configured PWM levels."""
+    return min(((abs(us - inject_us), 1), (abs(us - stop_us), 0), (abs(us - eject_us), -1)))[1]
+
+
+# --- connections -------------------------------------------------------------------
+
+def _split_udp(endpoint: str) -> tuple[str, str, int]:
+    parts = endpoint.split(":")
+    if len(parts) != 3 or parts[0] not in ("udpin", "udpout", "udp"):
+        raise EndpointError(f"endpoint {endpoint!r} is malformed: expected udpin:HOST:PORT or udpout:HOST:PORT")
+    kind, host, port_s = parts
+    try:
+        port = int(port_s)
+    except ValueError:
+        raise EndpointError(f"endpoint {endpoint!r}: port {port_s!r} is not a number") from None
+    if not 0 < port < 65536:
+        raise EndpointError(f"endpoint {endpoint!r}: port {port} is outside 1..65535")
+    try:
+        socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)
+    except socket.gaierror as e:
+        raise EndpointError(f"endpoint {endpoint!r}: host {host!r} cannot be resolved ({e.strerror})") from None
+    return kind, host, port
+
+
+def check_endpoint(endpoint: str) -> None:
+    """Refuse a malformed endpoint, an unresolvable host, or a udpin port already bound."""
+    if endpoint.startswith(("udpin:", "udpout:", "udp:")):
+        kind, host, port = _split_udp(endpoint)
+        if kind in ("udpin", "udp"):
+            # pymavlink binds with SO_REUSEADDR, which on Linux would let two
+            # programs share the port silently: probe it without that option.
+            probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            try:
+                probe.bind((host, port))
+            except OSError as e:
+                if e.errno == errno.EADDRINUSE:
+                    raise EndpointError(f"endpoint {endpoint!r}: port {port} is already in use") from None
+                raise EndpointError(f"endpoint {endpoint!r}: cannot bind ({e.strerror})") from None
+            finally:
+                probe.close()
+    elif endpoint.startswith(("tcp:", "tcpin:")) or endpoint.startswith("/dev/"):
+        return
+    else:
+        raise EndpointError(f"endpoint {endpoint!r} is malformed: expected udpin:HOST:PORT, "
+                            f"udpout:HOST:PORT, tcp:HOST:PORT or a serial device /dev/...,BAUD")
+
+
+def connect(endpoint: str, source_system: int, source_component: int):
+    """A pymavlink connection (MAVLink 2, ardupilotmega dialect), checked first."""
+    check_endpoint(endpoint)
+    try:
+        conn = mavutil.mavlink_connection(endpoint, source_system=source_system,
+                                          source_component=source_component,
+                                          dialect="ardupilotmega", autoreconnect=True)
+    except OSError as e:
+        raise EndpointError(f"endpoint {endpoint!r}: {e.strerror or e}") from None
+    conn.mav.robust_parsing = True
+    return conn
+
+
+def link_fd(conn) -> int | None:
+    port = getattr(conn, "port", None)
+    try:
+        return port.fileno() if port is not None else conn.fd
+    except (AttributeError, OSError):
+        return None
+
+
+def finite(*vals: float) -> bool:
+    return all(isinstance(v, (int, float)) and math.isfinite(v) for v in vals)

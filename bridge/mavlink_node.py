@@ -1,0 +1,290 @@
+"""The daemon as a MAVLink component: depth in, commands out, and good manners.
+
+Depth source and actuator sink for the loop, plus what a companion
+component owes the rest of the system: a 1 Hz HEARTBEAT, the PARAM
+protocol, STATUSTEXT, and a COMMAND_ACK for every command addressed to it.
+
+Single-threaded: the loop calls ``poll()`` while it waits for its next
+deadline; nothing here blocks for longer than the time it is given.
+A bad packet is counted and logged once per kind, never raised.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import select
+import time
+from collections import deque
+
+from .depth import DepthValidator
+from .mavlink_link import (RC_IGNORE, ballast_to_relays, ballast_to_servo_us, connect, link_fd, mavlink,
+                           override_channels, pressure_to_depth_m, pwm_pct_to_us, relative_alt_to_depth_m,
+                           vfr_alt_to_depth_m)
+
+log = logging.getLogger("depth-bridge")
+
+DRAIN_MAX = 256          # messages handled per poll pass, so a flood cannot hold a tick
+_ALL = 0
+
+
+class Counters(dict):
+    def inc(self, key: str, n: int = 1) -> None:
+        self[key] = self.get(key, 0) + n
+
+
+class MavlinkNode:
+    def __init__(self, cfg, validator: DepthValidator, stamp, *, lockstep: bool = False):
+        m = cfg["mavlink"]
+        self.cfg = cfg
+        self.sysid, self.compid = m["system_id"], m["component_id"]
+        self.ap_sys, self.ap_comp = m["autopilot_system_id"], m["autopilot_component_id"]
+        d = cfg["depth"]
+        self.depth_source = d["source"]
+        self.depth_sys, self.depth_comp = d["system_id"], d["component_id"]
+        self._p0, self._rho, self._g = d["surface_pressure_hpa"], d["water_density_kg_m3"], d["g_m_s2"]
+        self.validator = validator
+        self.stamp = stamp                      # daemon clock for arrival times
+        self.lockstep = lockstep
+        self.ap = connect(m["endpoint"], self.sysid, self.compid)
+        self.links = [self.ap]
+        if m["gcs_endpoint"]:
+            self.links.append(connect(m["gcs_endpoint"], self.sysid, self.compid))
+        self._fds = {link_fd(c): c for c in self.links}
+        self.counters = Counters()
+        self._logged_kinds: set[str] = set()
+        self.ap_heartbeat_t: float | None = None
+        self.ap_heartbeat_wall: float | None = None
+        self.last_stamp_ms = -1
+        self.fresh_sample = False       # a sample with a new source stamp since the tick took one
+        self.duplicate_sample = False
+        # Hooks the daemon fills in.
+        self.on_param_list = lambda: []
+        self.on_param_set = lambda name, value: (False, "no parameters")
+        self.on_setpoint = lambda depth_m: None
+        # Actuator output.
+        t = cfg["thrusters"]
+        self.thruster_channels = list(t["channels"])
+        b = cfg["ballast"]
+        self.ballast_cfg = b
+        self.ballast_sent: int | None = None
+        self.ballast_sent_t = -math.inf
+        self.pending_acks: deque = deque()
+        self.ack_problems = 0
+
+    # -- logging bad input once per kind --------------------------------------
+    def _bad(self, kind: str, detail: str) -> None:
+        self.counters.inc("bad_" + kind)
+        if kind not in self._logged_kinds:
+            self._logged_kinds.add(kind)
+            log.warning("ignored %s: %s (further ones are counted, not logged)", kind, detail)
+
+    # -- receive ----------------------------------------------------------------
+    def poll(self, max_wait_s: float) -> None:
+        """Handle what arrives within max_wait_s (wall seconds), bounded per pass."""
+        try:
+            ready, _, _ = select.select(list(self._fds), [], [], max(0.0, max_wait_s))
+        except (OSError, ValueError):
+            time.sleep(max(0.0, min(max_wait_s, 0.01)))
+            ready = list(self._fds)
+        for fd in ready:
+            conn = self._fds[fd]
+            for _ in range(DRAIN_MAX):
+                try:
+                    msg = conn.recv_msg()
+                except Exception as e:          # pymavlink raises on some malformed input
+                    self._bad("decode_error", repr(e))
+                    continue
+                if msg is None:
+                    break
+                try:
+                    self._dispatch(conn, msg)
+                except Exception as e:          # a handler bug must not take the loop down
+                    self._bad("handler_error", f"{msg.get_type()}: {e!r}")
+
+    def _dispatch(self, conn, msg) -> None:
+        mtype = msg.get_type()
+        if mtype == "BAD_DATA":
+            self._bad("bad_data", "unparseable bytes")
+            return
+        self.counters.inc("rx")
+        src_sys, src_comp = msg.get_srcSystem(), msg.get_srcComponent()
+        if mtype == self.depth_source:
+            if (src_sys, src_comp) != (self.depth_sys, self.depth_comp):
+                self.validator.reject("wrong_source")
+                return
+            self._depth(msg)
+        elif mtype == "HEARTBEAT":
+            if (src_sys, src_comp) == (self.ap_sys, self.ap_comp):
+                if self.ap_heartbeat_t is None:
+                    log.info("autopilot %d/%d heartbeat seen (type %d)", src_sys, src_comp, msg.type)
+                self.ap_heartbeat_t = self.stamp()
+                self.ap_heartbeat_wall = time.monotonic()
+        elif mtype == "COMMAND_ACK":
+            if (src_sys, src_comp) == (self.ap_sys, self.ap_comp):
+                self._ack(msg)
+        elif mtype in ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET"):
+            if self._for_me(msg):
+                getattr(self, "_" + mtype.lower())(conn, msg)
+        elif mtype in ("COMMAND_LONG", "COMMAND_INT"):
+            if self._for_me(msg):
+                self.counters.inc("commands_rx")
+                conn.mav.command_ack_send(msg.command, mavlink.MAV_RESULT_UNSUPPORTED, 0, 0, src_sys, src_comp)
+        elif mtype == "SET_POSITION_TARGET_LOCAL_NED":
+            if self._for_me(msg):
+                self._setpoint(msg)
+
+    def _for_me(self, msg) -> bool:
+        return msg.target_system == self.sysid and msg.target_component in (self.compid, _ALL)
+
+    def _depth(self, msg) -> None:
+        mtype = msg.get_type()
+        if mtype == "SCALED_PRESSURE2":
+            z = pressure_to_depth_m(msg.press_abs, self._p0, self._rho, self._g)
+        elif mtype == "GLOBAL_POSITION_INT":
+            z = relative_alt_to_depth_m(msg.relative_alt)
+        else:
+            z = vfr_alt_to_depth_m(msg.alt)
+        stamp_ms = getattr(msg, "time_boot_ms", -1)
+        if self.lockstep:
+            if stamp_ms == self.last_stamp_ms:
+                self.duplicate_sample = True
+                return
+            t = stamp_ms / 1000.0
+        else:
+            t = self.stamp()
+        reason = self.validator.offer(t, z, stamp_ms)
+        if reason is None:
+            self.last_stamp_ms = stamp_ms
+            self.fresh_sample = True
+        elif reason not in self._logged_kinds:
+            self._logged_kinds.add(reason)
+            log.warning("depth sample rejected (%s): %r m from %s (further ones counted)", reason, z, mtype)
+
+    def _setpoint(self, msg) -> None:
+        if msg.type_mask & mavlink.POSITION_TARGET_TYPEMASK_Z_IGNORE:
+            self._bad("setpoint_z_ignored", "SET_POSITION_TARGET_LOCAL_NED with z ignored")
+            return
+        if not math.isfinite(msg.z):
+            self._bad("setpoint_not_finite", f"z = {msg.z}")
+            return
+        self.on_setpoint(float(msg.z))          # NED z is positive down: a depth
+
+    # -- PARAM protocol ---------------------------------------------------------
+    def _param_value(self, conn, name: str, value: float, index: int, count: int) -> None:
+        conn.mav.param_value_send(name.encode(), value, mavlink.MAV_PARAM_TYPE_REAL32, count, index)
+
+    def _param_request_list(self, conn, msg) -> None:
+        plist = self.on_param_list()
+        for i, (name, value) in enumerate(plist):
+            self._param_value(conn, name, value, i, len(plist))
+
+    def _param_request_read(self, conn, msg) -> None:
+        plist = self.on_param_list()
+        names = [n for n, _ in plist]
+        pid = msg.param_id
+        if msg.param_index >= 0:
+            i = msg.param_index if msg.param_index < len(plist) else None
+        else:
+            i = names.index(pid) if pid in names else None
+        if i is None:
+            self.statustext(mavlink.MAV_SEVERITY_WARNING, f"unknown param {pid or msg.param_index}")
+            return
+        self._param_value(conn, plist[i][0], plist[i][1], i, len(plist))
+
+    def _param_set(self, conn, msg) -> None:
+        pid = msg.param_id
+        ok, text = self.on_param_set(pid, float(msg.param_value))
+        plist = self.on_param_list()
+        names = [n for n, _ in plist]
+        if pid not in names:
+            self.statustext(mavlink.MAV_SEVERITY_WARNING, f"unknown param {pid}"[:50])
+            return
+        if not ok:
+            self.statustext(mavlink.MAV_SEVERITY_WARNING, text[:50])
+        i = names.index(pid)
+        # Answered with the value now in force, whether or not the write was taken.
+        for link in self.links:
+            self._param_value(link, pid, plist[i][1], i, len(plist))
+
+    # -- send ---------------------------------------------------------------------
+    def heartbeat(self, state: int) -> None:
+        for c in self.links:
+            c.mav.heartbeat_send(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, state)
+
+    def statustext(self, severity: int, text: str) -> None:
+        for c in self.links:
+            c.mav.statustext_send(severity, text[:50].encode())
+
+    def send_thrusters(self, pwm_pct: int) -> None:
+        ch = override_channels(self.thruster_channels, pwm_pct_to_us(pwm_pct))
+        self.ap.mav.rc_channels_override_send(self.ap_sys, self.ap_comp, *ch)
+
+    def release_thrusters(self) -> None:
+        """Neutral, then give the channels back (0 releases channels 1-8)."""
+        self.send_thrusters(0)
+        ch = [0 if v != RC_IGNORE and i < 8 else v for i, v in enumerate(override_channels(self.thruster_channels, 0))]
+        self.ap.mav.rc_channels_override_send(self.ap_sys, self.ap_comp, *ch)
+
+    def send_ballast(self, cmd: int, now_s: float, force: bool = False) -> bool:
+        """On change, and refreshed every refresh_s; returns True if it sent."""
+        b = self.ballast_cfg
+        if not force and cmd == self.ballast_sent and now_s - self.ballast_sent_t < b["refresh_s"]:
+            return False
+        mav = self.ap.mav
+        if b["method"] == "relay":
+            valve, pump = ballast_to_relays(cmd)
+            # Close first, then open: never both at once.
+            order = [(b["valve_relay"], valve), (b["pump_relay"], pump)]
+            order.sort(key=lambda x: x[1])
+            for inst, state in order:
+                mav.command_long_send(self.ap_sys, self.ap_comp, mavlink.MAV_CMD_DO_SET_RELAY, 0,
+                                      inst, state, 0, 0, 0, 0, 0)
+                self.pending_acks.append((mavlink.MAV_CMD_DO_SET_RELAY, now_s + b["ack_timeout_s"],
+                                          f"relay {inst}={state}"))
+        else:
+            us = ballast_to_servo_us(cmd, b["servo_eject_us"], b["servo_stop_us"], b["servo_inject_us"])
+            mav.command_long_send(self.ap_sys, self.ap_comp, mavlink.MAV_CMD_DO_SET_SERVO, 0,
+                                  b["servo"], us, 0, 0, 0, 0, 0)
+            self.pending_acks.append((mavlink.MAV_CMD_DO_SET_SERVO, now_s + b["ack_timeout_s"],
+                                      f"servo {b['servo']}={us}"))
+        if len(self.pending_acks) > 64:           # bounded: the oldest are given up
+            self.pending_acks.popleft()
+            self.counters.inc("ack_missing")
+        self.ballast_sent = cmd
+        self.ballast_sent_t = now_s
+        return True
+
+    def _ack(self, msg) -> None:
+        for i, (cmd, deadline, what) in enumerate(self.pending_acks):
+            if cmd == msg.command:
+                del self.pending_acks[i]
+                if msg.result == mavlink.MAV_RESULT_ACCEPTED:
+                    self.counters.inc("ack_accepted")
+                else:
+                    self.counters.inc("ack_refused")
+                    self.ack_problems += 1
+                    name = mavlink.enums["MAV_RESULT"][msg.result].name if msg.result in mavlink.enums["MAV_RESULT"] else msg.result
+                    self._report_ack(f"ballast {what} refused: {name}")
+                return
+        self.counters.inc("ack_unexpected")
+
+    def check_acks(self, now_s: float) -> None:
+        while self.pending_acks and self.pending_acks[0][1] < now_s:
+            _, _, what = self.pending_acks.popleft()
+            self.counters.inc("ack_missing")
+            self.ack_problems += 1
+            self._report_ack(f"ballast {what}: no COMMAND_ACK")
+
+    def _report_ack(self, text: str) -> None:
+        key = "ack:" + text.split(":")[-1]
+        if key not in self._logged_kinds:
+            self._logged_kinds.add(key)
+            log.warning("%s (further ones are counted)", text)
+            self.statustext(mavlink.MAV_SEVERITY_WARNING, text)
+
+    def close(self) -> None:
+        for c in self.links:
+            try:
+                c.close()
+            except Exception:
+                pass

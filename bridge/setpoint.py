@@ -1,0 +1,63 @@
+"""Where the depth setpoint comes from: fixed, a CSV profile, the paper's profile, or MAVLink."""
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+from controller.profiles import PiecewiseLinear, constant, paper_profile
+from .config import ConfigError
+
+
+def load_profile_csv(path: Path) -> PiecewiseLinear:
+    """A CSV with a header row and columns time_s, depth_m."""
+    try:
+        with open(path, newline="") as f:
+            rows = list(csv.reader(f))
+    except OSError as e:
+        raise ConfigError(f"{path}: cannot read the setpoint profile ({e.strerror})") from None
+    if not rows or [c.strip() for c in rows[0][:2]] != ["time_s", "depth_m"]:
+        raise ConfigError(f"{path}: line 1 must be the header 'time_s,depth_m'")
+    times, depths = [], []
+    for i, row in enumerate(rows[1:], start=2):
+        if not row or not "".join(row).strip():
+            continue
+        try:
+            t, z = float(row[0]), float(row[1])
+        except (ValueError, IndexError):
+            raise ConfigError(f"{path}: line {i}: {','.join(row)!r} is not two numbers") from None
+        times.append(t)
+        depths.append(z)
+    try:
+        return PiecewiseLinear(times, depths)
+    except ValueError as e:
+        raise ConfigError(f"{path}: {e}") from None
+
+
+class Setpoint:
+    """The commanded depth at mission time t, clamped to the configured limits."""
+
+    def __init__(self, cfg):
+        sp = cfg["setpoint"]
+        self.min_m, self.max_m = sp["min_m"], sp["max_m"]
+        self.source = sp["source"]
+        if self.source == "paper":
+            self._f = paper_profile
+        elif self.source == "profile":
+            self._f = load_profile_csv(cfg.profile_path)
+        else:
+            self._f = constant(sp["depth_m"])
+        self.external_m: float | None = None
+
+    def clamp(self, z: float) -> float:
+        return min(max(z, self.min_m), self.max_m)
+
+    def set_external(self, depth_m: float) -> tuple[float, bool]:
+        """A setpoint from outside (MAVLink): stored clamped; returns it and whether it was clamped."""
+        z = self.clamp(depth_m)
+        self.external_m = z
+        return z, z != depth_m
+
+    def __call__(self, t_s: float) -> float:
+        if self.external_m is not None:
+            return self.external_m
+        return self.clamp(self._f(t_s))
