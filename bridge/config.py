@@ -178,12 +178,12 @@ ACTUATORS = Section("actuators", (
 ))
 
 
-def controller_params(cfg: dict[str, dict[str, Any]]):
+def controller_params(cfg: dict[str, dict[str, Any]], source: str = "config"):
     """ControllerParams from the [controller] and [actuators] sections."""
     from controller.design import ControllerParams
     c, a = cfg["controller"], cfg["actuators"]
     if a["pwm_max_pct"] % a["pwm_step_pct"]:
-        raise ConfigError(f"[actuators] pwm_max_pct = {a['pwm_max_pct']} is not a multiple of "
+        raise ConfigError(f"{source}: [actuators] pwm_max_pct = {a['pwm_max_pct']} is not a multiple of "
                           f"pwm_step_pct = {a['pwm_step_pct']}")
     return ControllerParams(
         g_m_s2=c["g_m_s2"], k_tank_1_s=c["k_tank_1_s"], tau_f_s=c["tau_f_s"], k_pi=c["k_pi"],
@@ -196,7 +196,7 @@ def controller_params(cfg: dict[str, dict[str, Any]]):
 def check_design(cfg: dict, source: str):
     """Build the controller's design and refuse it, naming the file, if it is not sound."""
     from controller.design import ComplementaryError, make_discrete
-    params = controller_params(cfg)
+    params = controller_params(cfg, source)
     try:
         make_discrete(params)
     except ComplementaryError as e:

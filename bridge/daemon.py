@@ -50,7 +50,12 @@ class Daemon:
         d = cfg["depth"]
         self.validator = DepthValidator(d["min_m"], d["max_m"], d["max_rate_m_s"], d["timeout_s"])
         self.failsafes = Failsafes(cfg.failsafe)
-        self.node = MavlinkNode(cfg, self.validator, self.clock.now, lockstep=lockstep)
+        # Heartbeats are timed on the mission clock, except in lockstep, where
+        # mission time runs as fast as the ticks and the autopilot's heartbeat
+        # keeps wall time: there it is wall time (times the speedup).
+        self.hb_clock = Clock(speedup) if lockstep else self.clock
+        self.node = MavlinkNode(cfg, self.validator, self.clock.now, lockstep=lockstep,
+                                heartbeat_stamp=self.hb_clock.now)
         self.node.on_param_list = self.param_list
         self.node.on_param_set = self.param_set
         self.node.on_setpoint = self.external_setpoint
@@ -131,6 +136,7 @@ class Daemon:
                  c["ballast"]["method"], self.clock.speedup, ", lockstep" if self.lockstep else "")
         self.running = True
         self.clock.restart()
+        self.hb_clock.restart()
         try:
             self.node.heartbeat(mavlink.MAV_STATE_BOOT)
             if self.lockstep:
@@ -214,17 +220,12 @@ class Daemon:
             self.max_lateness_s = lateness_s
         sample = self.validator.latest
         age = None if sample is None else t_s - sample.t_s
-        if self.lockstep:
-            hb_age = None if self.node.ap_heartbeat_wall is None else \
-                (time.monotonic() - self.node.ap_heartbeat_wall) * self.clock.speedup
-        else:
-            hb_age = None if self.node.ap_heartbeat_t is None else t_s - self.node.ap_heartbeat_t
-        if hb_age is None and t_s < self.cfg.failsafe.heartbeat_timeout_s:
-            hb_age = 0.0                       # grace at start: the autopilot may not have spoken yet
-        if age is None and t_s < self.cfg.failsafe.depth_timeout_s:
-            age_fs = 0.0
-        else:
-            age_fs = age
+        # Before the first heartbeat or sample, the time since start counts as its age:
+        # the autopilot and the sensor get one timeout to speak up.
+        hb_now = self.hb_clock.now() if self.lockstep else t_s
+        hb_t = self.node.ap_heartbeat_t
+        hb_age = hb_now - (0.0 if hb_t is None else hb_t)
+        age_fs = t_s if age is None else age
         usable = sample is not None and age is not None and age <= self.cfg.failsafe.depth_timeout_s
         depth = sample.depth_m if usable else None
         for tr in self.failsafes.update(t_s, age_fs, depth, hb_age):
@@ -306,7 +307,7 @@ class Daemon:
         log.info("t=%.0f s ticks %d overruns %d lateness med %.2f ms max %.2f ms | depth %s sp %.2f m | "
                  "ballast %+d pwm %+d | samples ok %d rejected %d | failsafe %s",
                  self.ticks * self.period_s, s["ticks"], s["overruns"], med, s["lateness_max_s"] * 1e3,
-                 f"{sample.depth_m:.2f} m" if sample else "none", self.setpoint(self.ticks * self.period_s),
+                 f"{sample.depth_m:.2f} m" if sample else "none", self.last_setpoint_m,
                  b, p, s["samples_accepted"], rej, self.failsafes.action() or "none")
 
     def _safe_stop(self) -> None:

@@ -80,8 +80,8 @@ class Failsafes:
                 if clear:
                     since = self._clear_since[cause]
                     if since is None:
-                        self._clear_since[cause] = now_s
-                    elif now_s - since >= c.recovery_s:
+                        since = self._clear_since[cause] = now_s
+                    if now_s - since >= c.recovery_s:
                         self.active[cause] = False
                         self._clear_since[cause] = None
                         out.append(Transition(cause, False, self._detail(cause, sample_age_s, depth_m, heartbeat_age_s)))

@@ -33,7 +33,7 @@ class Counters(dict):
 
 
 class MavlinkNode:
-    def __init__(self, cfg, validator: DepthValidator, stamp, *, lockstep: bool = False):
+    def __init__(self, cfg, validator: DepthValidator, stamp, *, lockstep: bool = False, heartbeat_stamp=None):
         m = cfg["mavlink"]
         self.cfg = cfg
         self.sysid, self.compid = m["system_id"], m["component_id"]
@@ -44,6 +44,7 @@ class MavlinkNode:
         self._p0, self._rho, self._g = d["surface_pressure_hpa"], d["water_density_kg_m3"], d["g_m_s2"]
         self.validator = validator
         self.stamp = stamp                      # daemon clock for arrival times
+        self.heartbeat_stamp = heartbeat_stamp or stamp
         self.lockstep = lockstep
         self.ap = connect(m["endpoint"], self.sysid, self.compid)
         self.links = [self.ap]
@@ -53,7 +54,6 @@ class MavlinkNode:
         self.counters = Counters()
         self._logged_kinds: set[str] = set()
         self.ap_heartbeat_t: float | None = None
-        self.ap_heartbeat_wall: float | None = None
         self.last_stamp_ms = -1
         self.fresh_sample = False       # a sample with a new source stamp since the tick took one
         self.duplicate_sample = False
@@ -117,8 +117,7 @@ class MavlinkNode:
             if (src_sys, src_comp) == (self.ap_sys, self.ap_comp):
                 if self.ap_heartbeat_t is None:
                     log.info("autopilot %d/%d heartbeat seen (type %d)", src_sys, src_comp, msg.type)
-                self.ap_heartbeat_t = self.stamp()
-                self.ap_heartbeat_wall = time.monotonic()
+                self.ap_heartbeat_t = self.heartbeat_stamp()
         elif mtype == "COMMAND_ACK":
             if (src_sys, src_comp) == (self.ap_sys, self.ap_comp):
                 self._ack(msg)

@@ -108,13 +108,22 @@ class ComplementaryController:
         e, uc = self._last_e, self._last_uc
         a_next = self._a_b0 * e + self._sa
         b_next = self._b_b0 * uc + self._sb
+        same_split = (params.allocation == self.params.allocation
+                      and len(dd.P1.sections) * 3 == len(self._p1) and len(dd.P2.sections) * 3 == len(self._p2))
         p1_next = self._next_outputs(self._p1, self._s1, uc)
         p2_next = self._next_outputs(self._p2, self._s2, uc)
         self._load(dd)
         self._sa = a_next - self._a_b0 * e
         self._sb = b_next - self._b_b0 * uc
-        self._s1 = self._reseat(self._p1, p1_next, uc)
-        self._s2 = self._reseat(self._p2, p2_next, uc)
+        if same_split:
+            self._s1 = self._reseat(self._p1, p1_next, uc)
+            self._s2 = self._reseat(self._p2, p2_next, uc)
+        else:
+            # A new allocation has no old output to continue: its split starts at
+            # rest.  The force command u_c itself still continues without a bump
+            # (and to complementary, a high-pass at rest passes all of it at once).
+            self._s1 = [0.0, 0.0]
+            self._s2 = [0.0, 0.0]
 
     @staticmethod
     def _next_outputs(coef, states, x):
@@ -135,6 +144,10 @@ class ComplementaryController:
     # -- the hot path ---------------------------------------------------------
     def step(self, depth_setpoint_m: float, depth_m: float) -> ControlOutput:
         e = depth_setpoint_m - depth_m
+        if e - e != 0.0:
+            # NaN or infinite error: no force, nothing commanded, and no state
+            # touched, so the next good sample carries on where this left off.
+            return ControlOutput(e, 0.0, 0.0, 0.0, 0, 0, True)
         # Fig. 5 anti-windup PI, the loop through B's feedthrough solved exactly.
         sa, sb = self._sa, self._sb
         a_out = self._a_b0 * e + sa
@@ -147,12 +160,9 @@ class ComplementaryController:
         elif v < -lim:
             uc = -lim
             sat = True
-        elif v == v:
+        else:
             uc = v
             sat = False
-        else:                      # NaN error: no force, flagged
-            uc = 0.0
-            sat = True
         b_out = self._b_b0 * uc + sb
         self._sa = self._a_b1 * e - self._a_a1 * a_out
         self._sb = self._b_b1 * uc - self._b_a1 * b_out

@@ -14,6 +14,8 @@ def quantise_ballast(u1_kg_s: float, alpha1_kg_s: float) -> int:
     """Eq. (31): the nearest of alpha1 * {-1, 0, 1} (-1 eject, 0 stop, +1 inject)."""
     if u1_kg_s != u1_kg_s:          # NaN
         return 0
+    if abs(u1_kg_s) >= alpha1_kg_s:  # at or beyond a level: no rounding to decide (and inf safe)
+        return 1 if u1_kg_s > 0.0 else -1
     d0 = abs(u1_kg_s)
     if u1_kg_s > 0.0:
         return 1 if abs(u1_kg_s - alpha1_kg_s) < d0 else 0

@@ -86,7 +86,48 @@ def build_parser() -> argparse.ArgumentParser:
     sc.add_argument("--plot", help="write PNG panels to this file")
     sc.add_argument("--out", help="directory for CSV, JSON, Markdown table and PNG of every run")
     sc.set_defaults(func=cmd_scenario)
+
+    ve = sub.add_parser("vehicle", help="the SITL vehicle: a simulated ArduSub autopilot and heave plant over MAVLink 2")
+    ve.add_argument("--config", help="vehicle TOML file (default config/vehicle.toml); [sitl] configures the autopilot")
+    ve.add_argument("--endpoint", help="MAVLink endpoint, udpin:HOST:PORT or udpout:HOST:PORT (default: [sitl] endpoint)")
+    ve.add_argument("--speedup", type=_vehicle_arg("positive_float"), default=1.0, metavar="N",
+                    help="simulated time runs N times faster than the wall clock (default 1)")
+    ve.add_argument("--lockstep", type=_vehicle_arg("positive_float"), metavar="RATE_HZ",
+                    help="deterministic: advance 1/RATE_HZ simulated seconds per RC override from the GCS")
+    ve.add_argument("--fault", action="append", default=[], type=_vehicle_arg("parse_fault"), metavar="KIND:START:END",
+                    help="inject a fault over [START, END) simulated seconds (repeatable); KIND: depth-dropout, "
+                         "heartbeat-loss, depth-nan, depth-stuck")
+    ve.add_argument("--duration", type=_vehicle_arg("positive_float"), metavar="S",
+                    help="stop after S simulated seconds (default: run until SIGINT/SIGTERM)")
+    ve.add_argument("--json", metavar="FILE", help="write a summary (final state, commands, counters) at exit")
+    ve.add_argument("--trace", metavar="FILE", help="write the true state as CSV, one row per physics step "
+                                                    "(per command tick in lockstep)")
+    ve.add_argument("--initial-depth", type=_vehicle_arg("nonnegative_float"), metavar="M",
+                    help="initial depth (default: [sitl] initial_depth_m, or the scenario's)")
+    ve.add_argument("--initial-tank-kg", type=_vehicle_arg("nonnegative_float"), metavar="KG",
+                    help="initial water in the ballast tank (default: [sitl] initial_tank_kg)")
+    ve.add_argument("--net-buoyancy", type=_vehicle_arg("net_buoyancy"), metavar="KG",
+                    help="net buoyancy, positive floats up (default: [vehicle] net_buoyancy_kg, or the scenario's)")
+    ve.add_argument("--scenario", type=_vehicle_arg("scenario_name"), metavar="NAME",
+                    help="initial depth and net buoyancy of a paper scenario (paper-neutral, paper-trim, ...); "
+                         "--initial-depth and --net-buoyancy still override")
+    ve.add_argument("--verbose", "-v", action="store_true", help="log more (every thruster change, resends, ...)")
+    ve.set_defaults(func=cmd_vehicle)
     return ap
+
+
+def cmd_vehicle(args) -> int:
+    from .vehicle import cmd_vehicle as run_vehicle
+    return run_vehicle(args)
+
+
+def _vehicle_arg(name: str):
+    """An argparse type that imports sim.vehicle only when the option is used."""
+    def convert(text: str):
+        from . import vehicle
+        return getattr(vehicle, name)(text)
+    convert.__name__ = name
+    return convert
 
 
 def main(argv=None) -> int:

@@ -50,11 +50,6 @@ def test_ballast_table(u1, expected):
     assert quantise_ballast(u1, A1) == expected
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "BUG controller/quantise.py quantise_ballast compares float distances abs(u1 - alpha1) < abs(u1): "
-    "for u1 = +-inf both are inf, and for |u1| above about alpha1 * 2**53 (9e11 kg/s with alpha1 = 1e-4) "
-    "u1 - alpha1 rounds to u1, so the strict '<' is False and the result is 0 (stop), although the "
-    "module docstring says an infinite demand gives the end of the range (+-1); quantise_pwm handles inf"))
 @pytest.mark.parametrize("u1, expected", [(math.inf, 1), (-math.inf, -1), (2.0 ** 41, 1), (-1e300, -1)])
 def test_ballast_infinite_or_huge_demand_gives_range_end(u1, expected):
     assert quantise_ballast(u1, A1) == expected
@@ -179,7 +174,7 @@ def test_ballast_property_nearest_of_three_levels(u1, alpha1):
 
 
 @settings(max_examples=200, deadline=None)
-@given(u=finite, v=finite)           # |u| <= 1e6 kg/s; beyond ~1e12 see the xfail above
+@given(u=finite, v=finite)           # |u| <= 1e6 kg/s; huge and infinite demands have their own table test
 def test_ballast_property_monotone(u, v):
     lo, hi = sorted((u, v))
     assert quantise_ballast(lo, A1) <= quantise_ballast(hi, A1)

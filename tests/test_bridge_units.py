@@ -1,0 +1,216 @@
+"""Unit tests of the daemon's pure parts: failsafes, depth checks, params, setpoints, config."""
+import math
+from pathlib import Path
+
+import pytest
+
+from bridge.config import ConfigError
+from bridge.daemon_config import DaemonConfig
+from bridge.depth import DepthValidator
+from bridge.failsafe import FailsafeConfig, Failsafes
+from bridge.mavlink_link import (EndpointError, ballast_to_relays, check_endpoint, depth_to_pressure_hpa,
+                                 depth_to_relative_alt_mm, override_channels, pressure_to_depth_m,
+                                 pwm_pct_to_us, relative_alt_to_depth_m, relays_to_ballast,
+                                 servo_us_to_ballast, us_to_pwm_pct)
+from bridge.params import BY_NAME, PARAMS, from_wire, to_wire
+from bridge.setpoint import Setpoint, load_profile_csv
+from sim.sitl import write_config
+
+
+# --- failsafes -------------------------------------------------------------------
+
+def fs(**kw):
+    return Failsafes(FailsafeConfig(**kw))
+
+
+def test_stale_depth_enters_at_once_and_clears_after_recovery_time():
+    f = fs(depth_timeout_s=1.0, recovery_s=2.0)
+    assert f.update(0.0, 0.1, 5.0, 0.0) == [] and f.action() is None
+    tr = f.update(1.0, 1.05, None, 0.0)
+    assert [(t.cause, t.entered) for t in tr] == [("depth_stale", True)]
+    assert f.action() == "surface"
+    # samples come back: still in failsafe until they have been good for 2 s
+    assert f.update(2.0, 0.05, 5.0, 0.0) == []
+    assert f.update(3.9, 0.05, 5.0, 0.0) == [] and f.action() == "surface"
+    tr = f.update(4.0, 0.05, 5.0, 0.0)
+    assert [(t.cause, t.entered) for t in tr] == [("depth_stale", False)]
+    assert f.action() is None
+
+
+def test_recovery_restarts_when_the_cause_comes_back():
+    f = fs(depth_timeout_s=1.0, recovery_s=2.0)
+    f.update(0.0, 2.0, None, 0.0)
+    f.update(1.0, 0.1, 5.0, 0.0)
+    f.update(2.5, 1.5, None, 0.0)         # bad again: the clock restarts
+    assert f.update(3.1, 0.1, 5.0, 0.0) == []
+    assert f.update(4.5, 0.1, 5.0, 0.0) == [] and f.action() == "surface"
+    assert f.update(5.2, 0.1, 5.0, 0.0)[0].entered is False
+
+
+def test_max_depth_has_hysteresis():
+    f = fs(max_depth_m=10.0, max_depth_hysteresis_m=1.0, recovery_s=0.0)
+    assert f.update(0, 0.0, 10.5, 0.0)[0].cause == "depth_over_max"
+    assert f.update(1, 0.0, 9.5, 0.0) == [] and f.action() == "surface"   # inside the band
+    assert f.update(2, 0.0, 8.9, 0.0)[0].entered is False
+
+
+def test_most_severe_action_wins_and_warn_keeps_control():
+    f = fs(heartbeat_action="warn", depth_action="neutral", heartbeat_timeout_s=3.0)
+    f.update(0, 0.0, 5.0, 4.0)
+    assert f.action() == "warn"
+    f.update(1, 5.0, None, 4.0)
+    assert f.action() == "neutral"
+    assert f.entries == {"depth_stale": 1, "depth_over_max": 0, "heartbeat_lost": 1}
+
+
+# --- depth validation ------------------------------------------------------------------
+
+def test_depth_validator_counts_each_reason():
+    v = DepthValidator(-1.0, 100.0, max_rate_m_s=2.0, reseed_after_s=1.0)
+    assert v.offer(0.0, 5.0) is None
+    assert v.offer(0.1, math.nan) == "not_finite"
+    assert v.offer(0.1, math.inf) == "not_finite"
+    assert v.offer(0.1, 150.0) == "out_of_range"
+    assert v.offer(0.1, -3.0) == "out_of_range"
+    assert v.offer(0.1, 6.0) == "rate_of_change"      # 10 m/s
+    assert v.offer(0.1, 5.1) is None                  # 1 m/s
+    assert v.latest.depth_m == 5.1 and v.accepted == 2
+    assert v.rejected["not_finite"] == 2 and v.rejected["out_of_range"] == 2
+    assert v.rejected["rate_of_change"] == 1
+
+
+def test_depth_validator_reseeds_after_the_timeout():
+    v = DepthValidator(-1.0, 100.0, max_rate_m_s=1.0, reseed_after_s=1.0)
+    v.offer(0.0, 5.0)
+    assert v.offer(0.5, 20.0) == "rate_of_change"
+    assert v.offer(1.5, 20.0) is None                  # last good one is stale: a real jump
+
+
+def test_depth_validator_refuses_a_sample_stamped_earlier():
+    v = DepthValidator(-1.0, 100.0, 2.0, 1.0)
+    v.offer(0.0, 5.0, 1000)
+    assert v.offer(0.05, 5.0, 900) == "stale_stamp"
+
+
+# --- the shared MAVLink codec ----------------------------------------------------------
+
+@pytest.mark.parametrize("z", [0.0, 1.0, 5.0, 123.4])
+def test_depth_encodings_round_trip(z):
+    p = depth_to_pressure_hpa(z, 1013.25, 1025.0, 9.81)
+    assert pressure_to_depth_m(p, 1013.25, 1025.0, 9.81) == pytest.approx(z, abs=1e-9)
+    assert relative_alt_to_depth_m(depth_to_relative_alt_mm(z)) == pytest.approx(z, abs=5e-4)
+    assert depth_to_relative_alt_mm(5.0) == -5000            # negative below the surface
+
+
+def test_ardusub_pressure_convention():
+    # 10 m of sea water is 1005.5 hPa above the surface pressure
+    assert pressure_to_depth_m(1013.25 + 1005.525, 1013.25, 1025.0, 9.81) == pytest.approx(10.0)
+
+
+def test_pwm_and_ballast_mappings():
+    assert pwm_pct_to_us(0) == 1500 and pwm_pct_to_us(100) == 1900 and pwm_pct_to_us(-100) == 1100
+    assert us_to_pwm_pct(1540) == 10
+    ch = override_channels([3], 1540)
+    assert len(ch) == 18 and ch[2] == 1540 and ch[0] == 65535 and ch[8] == 0
+    for cmd in (-1, 0, 1):
+        assert relays_to_ballast(*map(bool, ballast_to_relays(cmd))) == cmd
+        assert servo_us_to_ballast({-1: 1100, 0: 1500, 1: 1900}[cmd], 1100, 1500, 1900) == cmd
+    assert relays_to_ballast(True, True) == 0
+
+
+@pytest.mark.parametrize("ep", ["udpin:127.0.0.1", "udpx:127.0.0.1:5", "udpin:127.0.0.1:notaport",
+                                "udpout:127.0.0.1:70000", "bogus", "udpout:no-such-host.invalid:5"])
+def test_malformed_endpoints_are_refused(ep):
+    with pytest.raises(EndpointError) as e:
+        check_endpoint(ep)
+    assert ep.split(":")[0] in str(e.value) or "malformed" in str(e.value)
+
+
+def test_busy_udp_port_is_detected():
+    import socket
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    try:
+        with pytest.raises(EndpointError, match="already in use"):
+            check_endpoint(f"udpin:127.0.0.1:{s.getsockname()[1]}")
+    finally:
+        s.close()
+
+
+# --- parameters ----------------------------------------------------------------------------
+
+def test_param_names_fit_mavlink_and_ranges_follow_the_schema():
+    assert all(len(p.name) <= 16 for p in PARAMS)
+    p = BY_NAME["CTL_K_PI"]
+    assert from_wire(p, 0.2) == 0.2
+    with pytest.raises(ValueError, match="allowed"):
+        from_wire(p, -1.0)
+    with pytest.raises(ValueError, match="finite"):
+        from_wire(p, math.nan)
+    with pytest.raises(ValueError, match="read-only"):
+        from_wire(BY_NAME["CTL_RATE_HZ"], 20.0)
+    a = BY_NAME["CTL_ALLOC"]
+    assert from_wire(a, 1.0) == "thrusters-only" and to_wire(a, "thrusters-only") == 1.0
+    with pytest.raises(ValueError):
+        from_wire(a, 0.5)
+    assert from_wire(BY_NAME["CTL_F_LIM"], 0.0) is None          # 0 = auto
+
+
+# --- setpoints and the daemon's config -------------------------------------------------------
+
+def test_profile_csv(tmp_path):
+    f = tmp_path / "p.csv"
+    f.write_text("time_s,depth_m\n0,2\n10,4\n")
+    prof = load_profile_csv(f)
+    assert prof(5.0) == 3.0 and prof(100.0) == 4.0
+    f.write_text("time_s,depth_m\n0,2\nten,4\n")
+    with pytest.raises(ConfigError, match="line 3"):
+        load_profile_csv(f)
+    f.write_text("t,z\n0,2\n")
+    with pytest.raises(ConfigError, match="header"):
+        load_profile_csv(f)
+
+
+def test_setpoint_sources_and_clamping(tmp_path):
+    cfg = DaemonConfig(write_config(tmp_path / "a.toml", setpoint={"source": "paper", "max_m": 4.0}))
+    sp = Setpoint(cfg)
+    assert sp(0.0) == 4.0 and sp(250.0) == 1.0
+    cfg = DaemonConfig(write_config(tmp_path / "b.toml", setpoint={"source": "mavlink", "depth_m": 3.0}))
+    sp = Setpoint(cfg)
+    assert sp(0.0) == 3.0
+    assert sp.set_external(500.0) == (100.0, True) and sp(1.0) == 100.0
+
+
+def test_shipped_daemon_configs_load():
+    root = Path(__file__).resolve().parent.parent / "config"
+    for name in ("bridge.toml", "bridge-ardusub.toml"):
+        cfg = DaemonConfig(root / name)
+        assert cfg.controller.k_pi == pytest.approx(0.1201)
+        assert cfg["mavlink"]["component_id"] == 191
+
+
+@pytest.mark.parametrize("overrides, words", [
+    ({"depth": {"source": "DEPTH_PLEASE"}}, ["[depth]", "source", "DEPTH_PLEASE", "SCALED_PRESSURE2"]),
+    ({"controller": {"rate_hz": 5000.0}}, ["[controller]", "rate_hz", "5000", "[1, 1000]"]),
+    ({"failsafe": {"depth_action": "panic"}}, ["[failsafe]", "depth_action", "panic"]),
+    ({"thrusters": {"channels": [3, 40]}}, ["[thrusters]", "channels", "item 1"]),
+    ({"ballast": {"valve_relay": 1, "pump_relay": 1}}, ["[ballast]", "valve_relay"]),
+    ({"setpoint": {"source": "profile"}}, ["[setpoint]", "profile_file"]),
+    ({"mavlink": {"sytem_id": 3}}, ["[mavlink]", "sytem_id", "unknown key"]),
+    ({"controller": {"tau_f_s": "fast"}}, ["[controller]", "tau_f_s", "'fast'", "wrong type"]),
+])
+def test_bad_daemon_config_is_refused_with_the_place(tmp_path, overrides, words):
+    f = write_config(tmp_path / "bad.toml", **overrides)
+    with pytest.raises(ConfigError) as e:
+        DaemonConfig(f)
+    msg = str(e.value)
+    assert str(f) in msg
+    for w in words:
+        assert w in msg, (w, msg)
+
+
+def test_missing_mavlink_section_is_refused(tmp_path):
+    f = tmp_path / "c.toml"
+    f.write_text("[depth]\nsource = \"VFR_HUD\"\n")
+    with pytest.raises(ConfigError, match=r"missing required section \[mavlink\]"):
+        DaemonConfig(f)

@@ -1,0 +1,336 @@
+"""The daemon against the simulated vehicle: real processes, MAVLink over UDP on 127.0.0.1."""
+import json
+import math
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from bridge.mavlink_link import depth_to_pressure_hpa, mavlink, us_to_pwm_pct
+from bridge.params import PARAMS
+from sim import sitl
+from sim.demo import fly, live_figures
+from sim.scenarios import SCENARIOS, run
+from sim.vehicle_config import load_vehicle
+from tests.conftest import recv_until
+
+pytestmark = pytest.mark.integration
+
+
+def bridge_cfg(tmp_path, port, name="bridge.toml", **over):
+    over.setdefault("mavlink", {})["endpoint"] = f"udpout:127.0.0.1:{port}"
+    over.setdefault("log", {}).setdefault("summary_period_s", 5.0)
+    return sitl.write_config(tmp_path / name, **over)
+
+
+def wait_daemon(gcs, timeout_s=10.0):
+    """Send GCS heartbeats (as a GCS does, so the daemon learns our address) until it answers."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        gcs.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        m = recv_until(gcs, lambda m: m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 191, 0.3)
+        if m is not None:
+            return m
+    return None
+
+
+def wait_exit(p, timeout_s):
+    try:
+        return p.wait(timeout_s)
+    except subprocess.TimeoutExpired:
+        return None
+
+
+@pytest.fixture(scope="module")
+def offline_neutral():
+    vp, cp = load_vehicle()
+    return run(SCENARIOS["paper-neutral"], vp, cp)
+
+
+def test_lockstep_over_udp_reproduces_the_offline_trace(tmp_path, offline_neutral):
+    """Lockstep: same plant, same controller, same ticks: the same trace, over real UDP."""
+    trace, summary, (brc, vrc) = fly(tmp_path, "paper-neutral", lockstep=True, quiet=True)
+    assert (brc, vrc) == (0, 0)
+    off = offline_neutral.trace
+    n = len(off["t_s"])
+    assert len(trace["t_s"]) == n
+    # Depth crosses the link as float32 hPa (about 1 um of water at 5 m), so the
+    # depths agree to that, and the quantised commands are the same at every tick.
+    assert np.max(np.abs(trace["depth_m"] - off["depth_m"])) < 1e-4
+    assert np.array_equal(trace["pwm_cmd"], off["pwm_cmd"])
+    assert np.array_equal(trace["ballast_cmd"], off["ballast_cmd"])
+    np.testing.assert_allclose(trace["u_c_n"], off["u_c_n"], rtol=1e-3, atol=1e-3)
+
+
+def test_free_running_paper_neutral_matches_offline_figures(tmp_path, offline_neutral):
+    """On the clock at speedup 20: the same figures within what sampling can change.
+
+    Free-running, the daemon reads a 20 Hz sensor asynchronously (up to one
+    sensor period, 50 ms, of extra delay) and its commands reach the plant up
+    to one physics step (10 ms) late.  Against a closed loop whose crossover
+    is ~0.18 rad/s that is a phase change under 1 degree: the figures move
+    by a few per cent, not tens.  Bounds: RMS and max error within 15 %,
+    thruster impulse within 25 % (it counts PWM steps, which can shift by one).
+    """
+    vp, cp = load_vehicle()
+    trace, summary, (brc, vrc) = fly(tmp_path, "paper-neutral", speedup=20.0, quiet=True)
+    assert (brc, vrc) == (0, 0)
+    live = live_figures(trace, summary, 0.1, vp.alpha2_n)
+    off = offline_neutral.figures
+    assert len(trace["t_s"]) >= 0.95 * 3000
+    assert live["rms_error_m"] == pytest.approx(off["rms_error_m"], rel=0.15)
+    assert live["max_abs_error_m"] == pytest.approx(off["max_abs_error_m"], rel=0.15)
+    assert live["thruster_impulse_n_s"] == pytest.approx(off["thruster_impulse_n_s"], rel=0.25)
+    assert np.all(np.abs(trace["pwm_cmd"]) <= 100) and np.all(trace["pwm_cmd"] % 10 == 0)
+
+
+def _first(arr, pred):
+    idx = np.flatnonzero(pred(arr))
+    return int(idx[0]) if idx.size else None
+
+
+def test_depth_dropout_enters_failsafe_within_timeout_and_recovers(procs, tmp_path, mav_client):
+    port, gport = sitl.free_udp_port(), sitl.free_udp_port()
+    procs.vehicle(port, "--initial-depth", "5", "--speedup", "5", "--fault", "depth-dropout:6:11")
+    cfg = bridge_cfg(tmp_path, port, setpoint={"source": "fixed", "depth_m": 5.0},
+                     mavlink={"gcs_endpoint": f"udpin:127.0.0.1:{gport}"},
+                     failsafe={"recovery_s": 2.0})
+    b = procs.bridge(cfg, "--speedup", "5", "--duration", "25")
+    gcs = mav_client(f"udpout:127.0.0.1:{gport}")
+    texts = []
+    end = time.monotonic() + 15
+    while b.poll() is None and time.monotonic() < end:
+        gcs.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        m = gcs.recv_match(type="STATUSTEXT", blocking=True, timeout=0.2)
+        if m is not None:
+            texts.append(m.text)
+    assert wait_exit(b, 10) == 0, procs.log("bridge")
+    tr = sitl.read_trace(tmp_path / "bridge.csv")
+    fs = tr["failsafe"]
+    enter = _first(fs, lambda a: a == 3)
+    assert enter is not None, "no failsafe during the dropout"
+    # Entered on the first tick whose sample is older than the 1 s timeout.
+    assert 1.0 < tr["sample_age_s"][enter] <= 1.0 + 0.25
+    assert tr["sample_age_s"][enter - 1] <= 1.0
+    # While in failsafe: thrusters neutral, ballast eject (the default action).
+    seg = slice(enter, enter + 20)
+    assert np.all(tr["pwm_cmd"][seg] == 0) and np.all(tr["ballast_cmd"][seg] == -1)
+    # It lasted about the 5 s dropout (minus the timeout, plus the recovery time) and then cleared.
+    leave = enter + _first(fs[enter:], lambda a: a == 0)
+    dur = tr["t_s"][leave] - tr["t_s"][enter]
+    assert 5.0 - 1.0 + 2.0 - 1.0 <= dur <= 5.0 - 1.0 + 2.0 + 1.5
+    assert np.all(fs[leave:] == 0)
+    assert any("FAILSAFE depth_stale" in t for t in texts), texts
+    assert any("depth_stale cleared" in t for t in texts), texts
+    assert "failsafe entered: depth_stale" in procs.log("bridge")
+
+
+def test_heartbeat_loss_failsafe(procs, tmp_path):
+    port = sitl.free_udp_port()
+    procs.vehicle(port, "--initial-depth", "5", "--speedup", "5", "--fault", "heartbeat-loss:4:14")
+    cfg = bridge_cfg(tmp_path, port, setpoint={"source": "fixed", "depth_m": 6.0},
+                     failsafe={"heartbeat_action": "neutral", "recovery_s": 1.0})
+    b = procs.bridge(cfg, "--speedup", "5", "--duration", "25")
+    assert wait_exit(b, 15) == 0, procs.log("bridge")
+    tr = sitl.read_trace(tmp_path / "bridge.csv")
+    on = tr["failsafe"] == 2
+    assert on.any(), procs.log("bridge")
+    assert np.all(tr["pwm_cmd"][on] == 0) and np.all(tr["ballast_cmd"][on] == 0)
+    # Heartbeats stop for 10 s; with a 3 s timeout the failsafe lasts about 7 s + 1 s recovery.
+    assert 5.0 <= on.sum() * 0.1 <= 10.0
+    assert tr["failsafe"][-1] == 0
+    log = procs.log("bridge")
+    assert "failsafe entered: heartbeat_lost" in log and "failsafe cleared: heartbeat_lost" in log
+
+
+def test_max_depth_failsafe_surfaces_and_recovers_with_hysteresis(procs, tmp_path):
+    port = sitl.free_udp_port()
+    procs.vehicle(port, "--initial-depth", "7", "--speedup", "10")
+    cfg = bridge_cfg(tmp_path, port, setpoint={"source": "fixed", "depth_m": 7.0},
+                     failsafe={"max_depth_m": 6.0, "max_depth_hysteresis_m": 0.5, "recovery_s": 1.0,
+                               "surface_pwm_pct": -50})
+    b = procs.bridge(cfg, "--speedup", "10", "--duration", "40")
+    assert wait_exit(b, 15) == 0, procs.log("bridge")
+    tr = sitl.read_trace(tmp_path / "bridge.csv")
+    on = tr["failsafe"] == 3
+    first = _first(on, lambda a: a)
+    assert first is not None and first < 5                     # at 7 m from the start
+    assert np.all(tr["pwm_cmd"][on] == -50) and np.all(tr["ballast_cmd"][on] == -1)
+    leave = first + _first(on[first:], lambda a: ~a)
+    # Cleared only once the vehicle was above 6 - 0.5 m for the recovery time.
+    assert tr["depth_m"][leave] < 5.5
+    assert "failsafe cleared: depth_over_max" in procs.log("bridge")
+
+
+def test_param_list_and_set_round_trip(procs, tmp_path, mav_client):
+    port, gport = sitl.free_udp_port(), sitl.free_udp_port()
+    procs.vehicle(port, "--initial-depth", "5")
+    cfg = bridge_cfg(tmp_path, port, setpoint={"source": "fixed", "depth_m": 5.0},
+                     mavlink={"gcs_endpoint": f"udpin:127.0.0.1:{gport}"})
+    procs.bridge(cfg)
+    gcs = mav_client(f"udpout:127.0.0.1:{gport}")
+    hb = wait_daemon(gcs)
+    assert hb is not None and hb.type == mavlink.MAV_TYPE_ONBOARD_CONTROLLER and hb.get_srcSystem() == 255
+    gcs.mav.param_request_list_send(255, 191)
+    got = {}
+    end = time.monotonic() + 5
+    while time.monotonic() < end and len(got) < len(PARAMS):
+        m = gcs.recv_match(type="PARAM_VALUE", blocking=True, timeout=0.2)
+        if m:
+            got[m.param_id] = m
+    assert set(got) == {p.name for p in PARAMS}
+    assert all(m.param_count == len(PARAMS) for m in got.values())
+    assert got["CTL_K_PI"].param_value == pytest.approx(0.1201, rel=1e-6)
+    assert got["CTL_RATE_HZ"].param_value == 10.0
+
+    def set_and_read(name, value):
+        gcs.mav.param_set_send(255, 191, name.encode(), value, mavlink.MAV_PARAM_TYPE_REAL32)
+        m = recv_until(gcs, lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == name, 3)
+        assert m is not None, f"no PARAM_VALUE after setting {name}"
+        return m.param_value
+
+    assert set_and_read("CTL_K_PI", 0.2) == pytest.approx(0.2)
+    assert set_and_read("CTL_K_PI", 5000.0) == pytest.approx(0.2)          # refused: old value
+    assert set_and_read("CTL_RATE_HZ", 50.0) == 10.0                        # read-only
+    assert set_and_read("CTL_ALLOC", 1.0) == 1.0
+    gcs.mav.param_request_read_send(255, 191, b"CTL_K_PI", -1)
+    m = recv_until(gcs, lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == "CTL_K_PI", 3)
+    assert m.param_value == pytest.approx(0.2)
+    # A command the daemon does not do gets an ACK, UNSUPPORTED.
+    gcs.mav.command_long_send(255, 191, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0, 0)
+    ack = recv_until(gcs, lambda m: m.get_type() == "COMMAND_ACK", 3)
+    assert ack is not None and ack.result == mavlink.MAV_RESULT_UNSUPPORTED
+    time.sleep(0.3)
+    assert "param CTL_K_PI" in procs.log("bridge") and "refused" in procs.log("bridge")
+
+
+def test_mavlink_setpoint_is_used_and_clamped(procs, tmp_path, mav_client):
+    port, gport = sitl.free_udp_port(), sitl.free_udp_port()
+    procs.vehicle(port, "--initial-depth", "2", "--speedup", "5")
+    cfg = bridge_cfg(tmp_path, port, setpoint={"source": "mavlink", "depth_m": 2.0, "max_m": 8.0},
+                     mavlink={"gcs_endpoint": f"udpin:127.0.0.1:{gport}"})
+    b = procs.bridge(cfg, "--speedup", "5", "--duration", "12")
+    gcs = mav_client(f"udpout:127.0.0.1:{gport}")
+    assert wait_daemon(gcs) is not None
+    for z in (4.0, 4.0, 30.0, 30.0):
+        gcs.mav.set_position_target_local_ned_send(0, 255, 191, mavlink.MAV_FRAME_LOCAL_NED, 0b110111111011,
+                                                   0, 0, z, 0, 0, 0, 0, 0, 0, 0, 0)
+        time.sleep(0.4)
+    assert wait_exit(b, 15) == 0
+    sp = sitl.read_trace(tmp_path / "bridge.csv")["setpoint_m"]
+    assert sp[0] == 2.0 and 4.0 in sp and sp[-1] == 8.0 and sp.max() == 8.0
+
+
+def test_sigterm_sends_neutral_and_exits_zero(procs, tmp_path, mav_client):
+    """The test plays the autopilot, so it sees exactly what goes on the wire."""
+    port = sitl.free_udp_port()
+    ap = mav_client(f"udpin:127.0.0.1:{port}", sysid=1, compid=1)
+    cfg = bridge_cfg(tmp_path, port, setpoint={"source": "fixed", "depth_m": 8.0})
+    b = procs.bridge(cfg)
+    p = depth_to_pressure_hpa(2.0, 1013.25, 1025.0, 9.81)       # 6 m too shallow: full effort down
+    overrides = []
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 3.0:
+        ap.mav.heartbeat_send(mavlink.MAV_TYPE_SUBMARINE, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 4)
+        ap.mav.scaled_pressure2_send(int((time.monotonic() - t0) * 1000), p, 0, 1500)
+        m = ap.recv_match(blocking=True, timeout=0.05)
+        while m is not None:
+            if m.get_type() == "RC_CHANNELS_OVERRIDE":
+                overrides.append(m.chan3_raw)
+            elif m.get_type() == "COMMAND_LONG":
+                ap.mav.command_ack_send(m.command, mavlink.MAV_RESULT_ACCEPTED, 0, 0, 255, 191)
+            m = ap.recv_match(blocking=False)
+    assert overrides and max(overrides) > 1500                 # pushing down
+    b.send_signal(signal.SIGTERM)
+    last_rc, relays = None, {}
+    end = time.monotonic() + 3
+    while time.monotonic() < end:
+        m = ap.recv_match(blocking=True, timeout=0.1)
+        if m is None:
+            if b.poll() is not None:
+                break
+            continue
+        if m.get_type() == "RC_CHANNELS_OVERRIDE":
+            last_rc = m.chan3_raw
+        elif m.get_type() == "COMMAND_LONG" and m.command == mavlink.MAV_CMD_DO_SET_RELAY:
+            relays[int(m.param1)] = m.param2
+    assert wait_exit(b, 5) == 0
+    assert last_rc == 1500
+    assert relays == {0: 0.0, 1: 0.0}                          # valve closed, pump off
+
+
+def test_sigint_also_exits_zero_with_neutral(procs, tmp_path):
+    port = sitl.free_udp_port()
+    procs.vehicle(port, "--initial-depth", "5", "--speedup", "5")
+    cfg = bridge_cfg(tmp_path, port, setpoint={"source": "fixed", "depth_m": 9.0})
+    b = procs.bridge(cfg, "--speedup", "5")
+    time.sleep(2.0)
+    b.send_signal(signal.SIGINT)
+    assert wait_exit(b, 5) == 0
+    v = procs.procs[0]
+    time.sleep(0.3)
+    v.send_signal(signal.SIGTERM)
+    assert wait_exit(v, 5) == 0
+    summary = json.loads((tmp_path / "vehicle.json").read_text())
+    assert summary["applied"]["pwm_cmd"] == 0 and summary["applied"]["ballast_cmd"] == 0
+
+
+@pytest.mark.parametrize("source", ["GLOBAL_POSITION_INT", "SCALED_PRESSURE2"])
+def test_depth_sources_and_servo_ballast(procs, tmp_path, source):
+    port = sitl.free_udp_port()
+    procs.vehicle(port, "--initial-depth", "3", "--speedup", "10")
+    cfg = bridge_cfg(tmp_path, port, depth={"source": source}, ballast={"method": "servo"},
+                     setpoint={"source": "fixed", "depth_m": 4.0})
+    b = procs.bridge(cfg, "--speedup", "10", "--duration", "60")
+    assert wait_exit(b, 15) == 0, procs.log("bridge")
+    tr = sitl.read_trace(tmp_path / "bridge.csv")
+    assert np.all(tr["failsafe"][20:] == 0)
+    assert tr["depth_m"][0] == pytest.approx(3.0, abs=2e-3)
+    assert abs(tr["depth_m"][-1] - 4.0) < 0.6            # it went down towards 4 m
+    log = procs.log("bridge")
+    assert "no COMMAND_ACK" not in log and "refused" not in log
+
+
+def test_denied_ballast_commands_are_reported(procs, tmp_path):
+    port = sitl.free_udp_port()
+    procs.vehicle(port, "--initial-depth", "3", "--speedup", "5")
+    # Relay 5 does not exist on the vehicle: every DO_SET_RELAY to it is denied.
+    cfg = bridge_cfg(tmp_path, port, ballast={"valve_relay": 5}, setpoint={"source": "fixed", "depth_m": 3.0})
+    b = procs.bridge(cfg, "--speedup", "5", "--duration", "5")
+    assert wait_exit(b, 10) == 0
+    assert "relay 5=0 refused: MAV_RESULT_DENIED" in procs.log("bridge")
+
+
+def _run_cli(*args, timeout=20):
+    return subprocess.run([sys.executable, "-m", "bridge.cli", *args], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def test_bad_config_gives_one_line_error_and_exit_2(tmp_path):
+    f = sitl.write_config(tmp_path / "bad.toml", controller={"k_pi": -3.0})
+    r = _run_cli("run", "--config", str(f))
+    assert r.returncode == 2
+    err = r.stderr.strip().splitlines()
+    assert len(err) == 1 and str(f) in err[0] and "k_pi = -3.0" in err[0] and "allowed" in err[0]
+    r = _run_cli("run", "--config", str(tmp_path / "missing.toml"))
+    assert r.returncode == 2 and "no such config file" in r.stderr
+
+
+def test_busy_port_and_malformed_endpoint_give_exit_3(tmp_path):
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    try:
+        f = sitl.write_config(tmp_path / "a.toml", mavlink={"endpoint": f"udpin:127.0.0.1:{s.getsockname()[1]}"})
+        r = _run_cli("run", "--config", str(f))
+        assert r.returncode == 3 and "already in use" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    finally:
+        s.close()
+    f = sitl.write_config(tmp_path / "b.toml", mavlink={"endpoint": "udpout:127.0.0.1"})
+    r = _run_cli("run", "--config", str(f))
+    assert r.returncode == 3 and "malformed" in r.stderr
+    r = _run_cli("check", "--config", str(sitl.DEFAULT_BRIDGE_FILE))
+    assert r.returncode == 0 and "ok" in r.stdout
