@@ -70,6 +70,8 @@ class Daemon:
         self.max_lateness_s = 0.0
         self.last_out = None
         self.last_cmd = (0, 0)
+        self.last_setpoint_m = float("nan")
+        self.mission_t0: float | None = None      # the setpoint profile's t = 0: the first valid sample
         self._trace = open(trace_path, "w") if trace_path else None
         if self._trace:
             self._trace.write(",".join(TRACE_COLUMNS) + "\n")
@@ -220,18 +222,23 @@ class Daemon:
             self.max_lateness_s = lateness_s
         sample = self.validator.latest
         age = None if sample is None else t_s - sample.t_s
-        # Before the first heartbeat or sample, the time since start counts as its age:
-        # the autopilot and the sensor get one timeout to speak up.
+        # Before the first sample (or heartbeat) the vehicle is waiting, not failing:
+        # commands are neutral, and only after startup_timeout_s is it a failsafe.
+        grace = self.cfg.failsafe.startup_timeout_s
+        age_fs = age if age is not None else (0.0 if t_s < grace else t_s)
         hb_now = self.hb_clock.now() if self.lockstep else t_s
         hb_t = self.node.ap_heartbeat_t
-        hb_age = hb_now - (0.0 if hb_t is None else hb_t)
-        age_fs = t_s if age is None else age
+        hb_age = hb_now - hb_t if hb_t is not None else (0.0 if hb_now < grace else hb_now)
         usable = sample is not None and age is not None and age <= self.cfg.failsafe.depth_timeout_s
         depth = sample.depth_m if usable else None
         for tr in self.failsafes.update(t_s, age_fs, depth, hb_age):
             self._report_failsafe(tr)
         action = self.failsafes.action()
-        zd = self.setpoint(t_s)
+        if self.mission_t0 is None and usable:
+            self.mission_t0 = t_s
+            log.info("first valid depth sample: %.2f m; the setpoint profile starts now", sample.depth_m)
+        zd = self.setpoint(0.0 if self.mission_t0 is None else t_s - self.mission_t0)
+        self.last_setpoint_m = zd
         if not usable:
             self.stale_ticks += 1
         if action in ("neutral", "surface") or not usable:

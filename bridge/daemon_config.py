@@ -64,6 +64,8 @@ FAILSAFE = Section("failsafe", (
     Key("heartbeat_timeout_s", float, 3.0, 0.5, 60.0),
     Key("heartbeat_action", str, "neutral", choices=ACTIONS),
     Key("recovery_s", float, 2.0, 0.0, 600.0, doc="a cause must stay clear this long"),
+    Key("startup_timeout_s", float, 10.0, 0.0, 600.0,
+        doc="at start, wait this long for the first depth sample and heartbeat before a failsafe"),
     Key("surface_pwm_pct", int, 0, -100, 0, doc="thrust during 'surface' (0: neutral; negative is up)"),
 ))
 
@@ -99,7 +101,8 @@ class DaemonConfig:
             depth_timeout_s=r["depth"]["timeout_s"], depth_action=f["depth_action"],
             max_depth_m=f["max_depth_m"], max_depth_hysteresis_m=f["max_depth_hysteresis_m"],
             max_depth_action=f["max_depth_action"], heartbeat_timeout_s=f["heartbeat_timeout_s"],
-            heartbeat_action=f["heartbeat_action"], recovery_s=f["recovery_s"])
+            heartbeat_action=f["heartbeat_action"], recovery_s=f["recovery_s"],
+            startup_timeout_s=f["startup_timeout_s"])
 
     def __getitem__(self, section: str) -> dict[str, Any]:
         return self.raw[section]

@@ -24,6 +24,7 @@ class FailsafeConfig:
     heartbeat_timeout_s: float = 3.0
     heartbeat_action: str = "neutral"
     recovery_s: float = 2.0
+    startup_timeout_s: float = 10.0
 
 
 @dataclass(frozen=True)

@@ -116,5 +116,17 @@ def read_trace(path: Path) -> dict[str, np.ndarray]:
     return cols
 
 
+def from_first_sample(trace: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The daemon's trace from its first tick with a valid depth sample on.
+
+    Started beside the vehicle, the daemon ticks (neutral) for a few periods
+    before the first sample arrives; the mission, and the setpoint profile,
+    start at that sample.
+    """
+    ok = np.flatnonzero(np.isfinite(trace["depth_m"]))
+    i = int(ok[0]) if ok.size else len(trace["depth_m"])
+    return {k: v[i:] for k, v in trace.items()}
+
+
 def finite_or(x: float, default: float) -> float:
     return x if math.isfinite(x) else default

@@ -380,7 +380,7 @@ class SimVehicle:
             "wall_s": (time.monotonic() - self._wall0) if self._wall0 is not None else 0.0,
             "initial": dict(self.initial),
             "faults": [str(f) for f in self.opt.faults],
-            "final_state": {"t_s": st.t_s, "depth_m": st.depth_m, "heave_m_s": st.heave_m_s,
+            "final": {"t_s": st.t_s, "depth_m": st.depth_m, "heave_m_s": st.heave_m_s,
                             "tank_kg": st.tank_kg},
             "applied": {
                 "pwm_cmd": self.pwm,

@@ -287,8 +287,8 @@ def test_depth_sources_and_servo_ballast(procs, tmp_path, source):
                      setpoint={"source": "fixed", "depth_m": 4.0})
     b = procs.bridge(cfg, "--speedup", "10", "--duration", "60")
     assert wait_exit(b, 15) == 0, procs.log("bridge")
-    tr = sitl.read_trace(tmp_path / "bridge.csv")
-    assert np.all(tr["failsafe"][20:] == 0)
+    tr = sitl.from_first_sample(sitl.read_trace(tmp_path / "bridge.csv"))
+    assert np.all(tr["failsafe"] == 0)
     assert tr["depth_m"][0] == pytest.approx(3.0, abs=2e-3)
     assert abs(tr["depth_m"][-1] - 4.0) < 0.6            # it went down towards 4 m
     log = procs.log("bridge")

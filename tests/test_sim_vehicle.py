@@ -347,8 +347,8 @@ def test_lockstep_matches_offline_plant(vehicle, client, tmp_path):
     assert v.stop() == 0
     s = json.loads(summary.read_text())
     assert s["counters"]["command_ticks"] == len(pwms)
-    assert s["final_state"]["depth_m"] == pytest.approx(offline.state.depth_m, abs=1e-9)
-    assert s["final_state"]["t_s"] == pytest.approx(len(pwms) / rate)
+    assert s["final"]["depth_m"] == pytest.approx(offline.state.depth_m, abs=1e-9)
+    assert s["final"]["t_s"] == pytest.approx(len(pwms) / rate)
     rows = list(csv.DictReader(trace.open()))
     assert len(rows) == len(pwms)
     assert [int(r["pwm_cmd"]) for r in rows] == pwms
@@ -455,7 +455,7 @@ def test_signal_exits_cleanly_with_outputs(vehicle, client, tmp_path, sig):
     assert v.stop(sig) == 0
     s = json.loads(summary.read_text())
     assert s["exit_reason"] == sig.name and s["mode"] == "free-running"
-    assert s["final_state"]["t_s"] > 0.5 and s["final_state"]["depth_m"] > 4.0
+    assert s["final"]["t_s"] > 0.5 and s["final"]["depth_m"] > 4.0
     assert s["applied"]["pwm_cmd"] == 25 and s["applied"]["thruster_us"] == 1600
     assert s["counters"]["overrides_received"] == 1
     rows = list(csv.DictReader(trace.open()))
@@ -470,7 +470,7 @@ def test_duration_stops_with_outputs(vehicle, tmp_path):
     v = vehicle("--speedup", "20", "--duration", "4", "--json", summary)
     assert v.wait(8) == 0
     s = json.loads(summary.read_text())
-    assert s["exit_reason"] == "duration" and s["final_state"]["t_s"] == pytest.approx(4.0)
+    assert s["exit_reason"] == "duration" and s["final"]["t_s"] == pytest.approx(4.0)
 
 
 def test_bad_endpoint_exit_3(vehicle):
