@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import math
+import select
 import signal
 import statistics
 import time
@@ -29,6 +30,19 @@ from .mavlink_link import mavlink
 from .mavlink_node import MavlinkNode
 from .params import BY_NAME, PARAMS, from_wire, to_wire
 from .setpoint import Setpoint
+from .transports import TickRecord, Transport
+
+
+def build_extra_transports(cfg, daemon) -> list:
+    """The transports beyond MAVLink that the config asks for (CAN, Zenoh)."""
+    out = []
+    if cfg["depth"]["source"] == "CAN" or cfg["outputs"]["actuators"] == "can":
+        from .can_transport import CanTransport
+        out.append(CanTransport(cfg, daemon.validator, daemon.clock.now))
+    if cfg["zenoh"]["enabled"]:
+        from .zenoh_transport import ZenohTransport
+        out.append(ZenohTransport(cfg, daemon))
+    return out
 
 log = logging.getLogger("depth-bridge")
 
@@ -54,11 +68,24 @@ class Daemon:
         # mission time runs as fast as the ticks and the autopilot's heartbeat
         # keeps wall time: there it is wall time (times the speedup).
         self.hb_clock = Clock(speedup) if lockstep else self.clock
-        self.node = MavlinkNode(cfg, self.validator, self.clock.now, lockstep=lockstep,
-                                heartbeat_stamp=self.hb_clock.now)
-        self.node.on_param_list = self.param_list
-        self.node.on_param_set = self.param_set
-        self.node.on_setpoint = self.external_setpoint
+        self.transports = []
+        self.node = None
+        if cfg["mavlink"]["endpoint"]:
+            self.node = MavlinkNode(cfg, self.validator, self.clock.now, lockstep=lockstep,
+                                    heartbeat_stamp=self.hb_clock.now)
+            self.node.on_param_list = self.param_list
+            self.node.on_param_set = self.param_set
+            self.node.on_setpoint = self.external_setpoint
+            self.transports.append(self.node)
+        self.transports += build_extra_transports(cfg, self)
+        by_name = {t.name: t for t in self.transports}
+        want = cfg["outputs"]["actuators"]
+        if want not in by_name:
+            raise ConfigError(f"{cfg.path}: [outputs] actuators = {want!r} but no {want} transport is configured")
+        self.actuators = by_name[want]
+        self._fd_handlers = {}
+        for t in self.transports:
+            self._fd_handlers.update(t.fds())
         self.running = False
         self.stop_reason = ""
         # Loop statistics.
@@ -72,6 +99,7 @@ class Daemon:
         self.last_cmd = (0, 0)
         self.last_setpoint_m = float("nan")
         self.mission_t0: float | None = None      # the setpoint profile's t = 0: the first valid sample
+        self._tick_listeners = [t for t in self.transports if type(t).on_tick is not Transport.on_tick]
         self._trace = open(trace_path, "w") if trace_path else None
         if self._trace:
             self._trace.write(",".join(TRACE_COLUMNS) + "\n")
@@ -119,10 +147,34 @@ class Daemon:
 
     def external_setpoint(self, depth_m: float) -> None:
         if self.setpoint.source != "mavlink":
-            self.node._bad("setpoint_not_accepted", "setpoint source is not mavlink")
+            log.warning("external setpoint %.2f m ignored: [setpoint] source is %r", depth_m, self.setpoint.source)
+            self.event("setpoint_refused", f"setpoint ignored: source is {self.setpoint.source}", "warning")
             return
         z, clamped = self.setpoint.set_external(depth_m)
-        log.info("setpoint from MAVLink: %.2f m%s", z, f" (clamped from {depth_m:.2f})" if clamped else "")
+        log.info("setpoint: %.2f m%s", z, f" (clamped from {depth_m:.2f})" if clamped else "")
+        self.event("setpoint", f"setpoint {z:.2f} m" + (f" (clamped from {depth_m:.2f})" if clamped else ""))
+
+    def event(self, kind: str, text: str, severity: str = "info") -> None:
+        for t in self.transports:
+            try:
+                t.on_event(kind, text, severity)
+            except Exception as e:        # a sink's failure is logged, never raised into the loop
+                log.error("%s: event not delivered: %r", t.name, e)
+
+    def poll(self, max_wait_s: float) -> None:
+        """Wait for input on any transport until max_wait_s (wall) has passed, and handle it."""
+        fds = self._fd_handlers
+        if not fds:
+            time.sleep(max(0.0, max_wait_s))
+            return
+        try:
+            ready, _, _ = select.select(list(fds), [], [], max(0.0, max_wait_s))
+        except (OSError, ValueError) as e:
+            log.error("select failed: %r", e)
+            time.sleep(min(max(0.0, max_wait_s), 0.01))
+            return
+        for fd in ready:
+            fds[fd]()
 
     # -- the loop ---------------------------------------------------------------------
     def _stop(self, signum, frame) -> None:
@@ -140,7 +192,10 @@ class Daemon:
         self.clock.restart()
         self.hb_clock.restart()
         try:
-            self.node.heartbeat(mavlink.MAV_STATE_BOOT)
+            for t in self.transports:
+                t.start()
+            self._heartbeat(mavlink.MAV_STATE_BOOT)
+            self.event("start", f"depth-bridge started: {c.controller.allocation} at {c.controller.rate_hz:g} Hz")
             if self.lockstep:
                 self._run_lockstep()
             else:
@@ -158,7 +213,7 @@ class Daemon:
             deadline = k * T
             wait = clock.wall_until(deadline)
             while wait > 0 and self.running:
-                self.node.poll(wait)
+                self.poll(wait)
                 wait = clock.wall_until(deadline)
             if not self.running:
                 break
@@ -174,7 +229,7 @@ class Daemon:
             self.tick(deadline, late)
             k += 1
             if now >= next_hb:
-                self.node.heartbeat(self._mav_state())
+                self._heartbeat(self._mav_state())
                 next_hb += 1.0
             if now >= next_summary:
                 self.summary()
@@ -191,17 +246,17 @@ class Daemon:
         next_summary = self.cfg["log"]["summary_period_s"]
         while self.running:
             t_wait_end = time.monotonic() + wall_timeout
-            self.node.fresh_sample = False
-            while self.running and not self.node.fresh_sample:
+            self.validator.fresh = False
+            while self.running and not self.validator.fresh:
                 if time.monotonic() >= next_hb_wall:
-                    self.node.heartbeat(self._mav_state())
+                    self._heartbeat(self._mav_state())
                     next_hb_wall += 1.0
                 left = t_wait_end - time.monotonic()
                 if left <= 0:
                     break
-                self.node.duplicate_sample = False
-                self.node.poll(min(left, 0.05))
-                if self.node.duplicate_sample and self.last_out is not None:
+                self.validator.duplicate = False
+                self.poll(min(left, 0.05))
+                if self.validator.duplicate and self.last_out is not None:
                     self._send(*self.last_cmd, k * T, force_ballast=False)   # our command was lost: again
             if not self.running:
                 break
@@ -227,7 +282,8 @@ class Daemon:
         grace = self.cfg.failsafe.startup_timeout_s
         age_fs = age if age is not None else (0.0 if t_s < grace else t_s)
         hb_now = self.hb_clock.now() if self.lockstep else t_s
-        hb_t = self.node.ap_heartbeat_t
+        heard = [t.vehicle_heard_t for t in self.transports if t.vehicle_heard_t is not None]
+        hb_t = max(heard) if heard else None
         hb_age = hb_now - hb_t if hb_t is not None else (0.0 if hb_now < grace else hb_now)
         usable = sample is not None and age is not None and age <= self.cfg.failsafe.depth_timeout_s
         depth = sample.depth_m if usable else None
@@ -253,14 +309,21 @@ class Daemon:
             ballast, pwm = out.ballast_cmd, out.pwm_cmd
         self.last_out = out
         self._send(ballast, pwm, t_s)
-        self.node.check_acks(t_s)
+        self.actuators.check(t_s)
         if self._trace:
             self._write_trace(t_s, zd, depth, out, ballast, pwm, action, age, lateness_s)
+        if self._tick_listeners:
+            rec = TickRecord(t_s, zd, depth, out, ballast, pwm, action, age, lateness_s)
+            for t in self._tick_listeners:
+                t.on_tick(rec)
 
     def _send(self, ballast: int, pwm: int, t_s: float, force_ballast: bool = False) -> None:
         self.last_cmd = (ballast, pwm)
-        self.node.send_thrusters(pwm)
-        self.node.send_ballast(ballast, t_s, force=force_ballast)
+        self.actuators.send_commands(ballast, pwm, t_s, force=force_ballast)
+
+    def _heartbeat(self, state: int) -> None:
+        if self.node is not None:
+            self.node.heartbeat(state)
 
     def _write_trace(self, t, zd, depth, out, ballast, pwm, action, age, late) -> None:
         nan = math.nan
@@ -276,12 +339,11 @@ class Daemon:
     def _report_failsafe(self, tr) -> None:
         if tr.entered:
             action = self.failsafes._action_of(tr.cause)
-            text = f"FAILSAFE {tr.cause}: {action}"
             log.warning("failsafe entered: %s, action %s (%s)", tr.cause, action, tr.detail)
-            self.node.statustext(mavlink.MAV_SEVERITY_CRITICAL, text)
+            self.event("failsafe_entered", f"FAILSAFE {tr.cause}: {action}", "critical")
         else:
             log.info("failsafe cleared: %s (%s)", tr.cause, tr.detail)
-            self.node.statustext(mavlink.MAV_SEVERITY_NOTICE, f"failsafe {tr.cause} cleared")
+            self.event("failsafe_cleared", f"failsafe {tr.cause} cleared", "notice")
 
     def _mav_state(self) -> int:
         a = self.failsafes.action()
@@ -301,7 +363,7 @@ class Daemon:
             "samples_accepted": self.validator.accepted,
             "samples_rejected": dict(self.validator.rejected),
             "failsafe_entries": dict(self.failsafes.entries),
-            "mavlink": dict(self.node.counters),
+            "transports": {t.name: t.counters() for t in self.transports},
         }
 
     def summary(self) -> None:
@@ -321,14 +383,20 @@ class Daemon:
         """Neutral thrusters and stopped ballast, sent more than once (UDP), on every exit path."""
         try:
             for _ in range(3):
-                self.node.send_thrusters(0)
-                self.node.send_ballast(0, math.inf, force=True)
+                self.actuators.send_neutral()
                 time.sleep(0.01)
-            self.node.heartbeat(mavlink.MAV_STATE_POWEROFF)
-            self.node.statustext(mavlink.MAV_SEVERITY_NOTICE, "depth-bridge stopped: neutral")
         except Exception as e:          # still exit: the vehicle's own override timeout is the backstop
             log.error("could not send the neutral commands: %r", e)
+        try:
+            self._heartbeat(mavlink.MAV_STATE_POWEROFF)
+            self.event("stop", f"depth-bridge stopped ({self.stop_reason or 'exit'}): neutral", "notice")
+        except Exception as e:
+            log.error("could not report the stop: %r", e)
         log.info("stopped (%s): %s", self.stop_reason or "exit", self.stats())
         if self._trace:
             self._trace.close()
-        self.node.close()
+        for t in reversed(self.transports):
+            try:
+                t.close()
+            except Exception as e:
+                log.error("%s: close failed: %r", t.name, e)

@@ -7,17 +7,18 @@ from typing import Any
 from .config import ACTUATORS, CONFIG_DIR, CONTROLLER, ConfigError, Key, Section, check_design, load
 from .failsafe import ACTIONS, FailsafeConfig
 
-DEPTH_SOURCES = ("SCALED_PRESSURE2", "GLOBAL_POSITION_INT", "VFR_HUD")
+DEPTH_SOURCES = ("SCALED_PRESSURE2", "GLOBAL_POSITION_INT", "VFR_HUD", "CAN")
+ACTUATOR_SINKS = ("mavlink", "can")
 SETPOINT_SOURCES = ("fixed", "profile", "paper", "mavlink")
 
 MAVLINK = Section("mavlink", (
-    Key("endpoint", str, doc="link to the autopilot, e.g. udpout:127.0.0.1:14551"),
+    Key("endpoint", str, "", doc="link to the autopilot, e.g. udpout:127.0.0.1:14551 (\"\": no MAVLink)"),
     Key("gcs_endpoint", str, "", doc="optional second link for a ground station (\"\": none)"),
     Key("system_id", int, 255, 1, 255, doc="ArduSub honours RC overrides only from SYSID_MYGCS (255)"),
     Key("component_id", int, 191, 1, 255, doc="MAV_COMP_ID_ONBOARD_COMPUTER"),
     Key("autopilot_system_id", int, 1, 1, 255),
     Key("autopilot_component_id", int, 1, 0, 255),
-), required=True)
+))
 
 DEPTH = Section("depth", (
     Key("source", str, "SCALED_PRESSURE2", choices=DEPTH_SOURCES),
@@ -42,6 +43,28 @@ SETPOINT = Section("setpoint", (
 
 THRUSTERS = Section("thrusters", (
     Key("channels", list, [3], 1, 18, item_type=int, doc="RC_CHANNELS_OVERRIDE channels of the vertical jets"),
+    Key("above_neutral", str, "down", choices=("down", "up"),
+        doc="what a PWM above 1500 us does; ArduSub's throttle channel: up"),
+))
+
+OUTPUTS = Section("outputs", (
+    Key("actuators", str, "mavlink", choices=ACTUATOR_SINKS, doc="which bus carries the ballast and thruster commands"),
+))
+
+# The CAN bus and its database (see the CAN issue); filled in by bridge/can_transport.py.
+CAN = Section("can", (
+    Key("interface", str, "socketcand", doc="any python-can interface"),
+    Key("channel", str, "can0"),
+    Key("host", str, "127.0.0.1", doc="socketcand server (interface = socketcand)"),
+    Key("port", int, 29536, 1, 65535),
+    Key("bitrate", int, 500000, 10000, 1000000),
+    Key("dbc_file", str, "auv.dbc", doc="the bus database, relative to this file's folder or config/"),
+))
+
+# Telemetry to shore and commands from shore (see the Zenoh issue).
+ZENOH = Section("zenoh", (
+    Key("enabled", bool, False),
+    Key("vehicle", str, "auv1", doc="the vehicle's name in the key space auv/<vehicle>/..."),
 ))
 
 BALLAST = Section("ballast", (
@@ -73,7 +96,7 @@ LOG = Section("log", (
     Key("summary_period_s", float, 10.0, 0.5, 3600.0),
 ))
 
-SCHEMA = (MAVLINK, DEPTH, SETPOINT, THRUSTERS, BALLAST, FAILSAFE, LOG, CONTROLLER, ACTUATORS)
+SCHEMA = (MAVLINK, DEPTH, SETPOINT, THRUSTERS, OUTPUTS, BALLAST, FAILSAFE, LOG, CONTROLLER, ACTUATORS, CAN, ZENOH)
 DEFAULT_FILE = CONFIG_DIR / "bridge.toml"
 
 
@@ -96,6 +119,15 @@ class DaemonConfig:
         b = r["ballast"]
         if b["method"] == "relay" and b["valve_relay"] == b["pump_relay"]:
             raise ConfigError(f"{src}: [ballast] valve_relay and pump_relay are both {b['valve_relay']}")
+        if not r["mavlink"]["endpoint"]:
+            if r["depth"]["source"] != "CAN":
+                raise ConfigError(f"{src}: [depth] source = {r['depth']['source']!r} needs a MAVLink link, "
+                                  f"but [mavlink] endpoint is empty")
+            if r["outputs"]["actuators"] == "mavlink":
+                raise ConfigError(f"{src}: [outputs] actuators = \"mavlink\" needs a MAVLink link, "
+                                  f"but [mavlink] endpoint is empty")
+            if r["setpoint"]["source"] == "mavlink":
+                raise ConfigError(f"{src}: [setpoint] source = \"mavlink\" needs a MAVLink link")
         f = r["failsafe"]
         self.failsafe = FailsafeConfig(
             depth_timeout_s=r["depth"]["timeout_s"], depth_action=f["depth_action"],

@@ -30,6 +30,8 @@ class DepthValidator:
         self.latest: DepthSample | None = None
         self.accepted = 0
         self.rejected = {r: 0 for r in REJECT_REASONS}
+        self.fresh = False        # set on every accepted sample; the lockstep loop clears it
+        self.duplicate = False    # set by a source that saw a sample it already had
 
     def reject(self, reason: str) -> None:
         self.rejected[reason] += 1
@@ -55,6 +57,7 @@ class DepthValidator:
             if reason is None:
                 self.latest = DepthSample(t_s, float(depth_m), source_time_ms)
                 self.accepted += 1
+                self.fresh = True
                 return None
         self.rejected[reason] += 1
         return reason

@@ -12,11 +12,11 @@ from __future__ import annotations
 
 import logging
 import math
-import select
 import time
 from collections import deque
 
 from .depth import DepthValidator
+from .transports import ActuatorSink, TickRecord, Transport
 from .mavlink_link import (RC_IGNORE, ballast_to_relays, ballast_to_servo_us, connect, link_fd, mavlink,
                            override_channels, pressure_to_depth_m, pwm_pct_to_us, relative_alt_to_depth_m,
                            vfr_alt_to_depth_m)
@@ -32,7 +32,9 @@ class Counters(dict):
         self[key] = self.get(key, 0) + n
 
 
-class MavlinkNode:
+class MavlinkNode(Transport, ActuatorSink):
+    name = "mavlink"
+
     def __init__(self, cfg, validator: DepthValidator, stamp, *, lockstep: bool = False, heartbeat_stamp=None):
         m = cfg["mavlink"]
         self.cfg = cfg
@@ -51,12 +53,10 @@ class MavlinkNode:
         if m["gcs_endpoint"]:
             self.links.append(connect(m["gcs_endpoint"], self.sysid, self.compid))
         self._fds = {link_fd(c): c for c in self.links}
-        self.counters = Counters()
+        self._counters = Counters()
         self._logged_kinds: set[str] = set()
         self.ap_heartbeat_t: float | None = None
         self.last_stamp_ms = -1
-        self.fresh_sample = False       # a sample with a new source stamp since the tick took one
-        self.duplicate_sample = False
         # Hooks the daemon fills in.
         self.on_param_list = lambda: []
         self.on_param_set = lambda name, value: (False, "no parameters")
@@ -64,6 +64,8 @@ class MavlinkNode:
         # Actuator output.
         t = cfg["thrusters"]
         self.thruster_channels = list(t["channels"])
+        # ArduSub's throttle: above 1500 us is up; this project's PWM: positive is down.
+        self._pwm_sign = -1 if t["above_neutral"] == "up" else 1
         b = cfg["ballast"]
         self.ballast_cfg = b
         self.ballast_sent: int | None = None
@@ -73,40 +75,36 @@ class MavlinkNode:
 
     # -- logging bad input once per kind --------------------------------------
     def _bad(self, kind: str, detail: str) -> None:
-        self.counters.inc("bad_" + kind)
+        self._counters.inc("bad_" + kind)
         if kind not in self._logged_kinds:
             self._logged_kinds.add(kind)
             log.warning("ignored %s: %s (further ones are counted, not logged)", kind, detail)
 
     # -- receive ----------------------------------------------------------------
-    def poll(self, max_wait_s: float) -> None:
-        """Handle what arrives within max_wait_s (wall seconds), bounded per pass."""
-        try:
-            ready, _, _ = select.select(list(self._fds), [], [], max(0.0, max_wait_s))
-        except (OSError, ValueError):
-            time.sleep(max(0.0, min(max_wait_s, 0.01)))
-            ready = list(self._fds)
-        for fd in ready:
-            conn = self._fds[fd]
-            for _ in range(DRAIN_MAX):
-                try:
-                    msg = conn.recv_msg()
-                except Exception as e:          # pymavlink raises on some malformed input
-                    self._bad("decode_error", repr(e))
-                    continue
-                if msg is None:
-                    break
-                try:
-                    self._dispatch(conn, msg)
-                except Exception as e:          # a handler bug must not take the loop down
-                    self._bad("handler_error", f"{msg.get_type()}: {e!r}")
+    def fds(self):
+        return {fd: (lambda c=conn: self._drain(c)) for fd, conn in self._fds.items()}
+
+    def _drain(self, conn) -> None:
+        """Handle what this link has received, bounded per pass so a flood cannot hold a tick."""
+        for _ in range(DRAIN_MAX):
+            try:
+                msg = conn.recv_msg()
+            except Exception as e:          # pymavlink raises on some malformed input
+                self._bad("decode_error", repr(e))
+                continue
+            if msg is None:
+                break
+            try:
+                self._dispatch(conn, msg)
+            except Exception as e:          # a handler bug must not take the loop down
+                self._bad("handler_error", f"{msg.get_type()}: {e!r}")
 
     def _dispatch(self, conn, msg) -> None:
         mtype = msg.get_type()
         if mtype == "BAD_DATA":
             self._bad("bad_data", "unparseable bytes")
             return
-        self.counters.inc("rx")
+        self._counters.inc("rx")
         src_sys, src_comp = msg.get_srcSystem(), msg.get_srcComponent()
         if mtype == self.depth_source:
             if (src_sys, src_comp) != (self.depth_sys, self.depth_comp):
@@ -117,7 +115,7 @@ class MavlinkNode:
             if (src_sys, src_comp) == (self.ap_sys, self.ap_comp):
                 if self.ap_heartbeat_t is None:
                     log.info("autopilot %d/%d heartbeat seen (type %d)", src_sys, src_comp, msg.type)
-                self.ap_heartbeat_t = self.heartbeat_stamp()
+                self.ap_heartbeat_t = self.vehicle_heard_t = self.heartbeat_stamp()
         elif mtype == "COMMAND_ACK":
             if (src_sys, src_comp) == (self.ap_sys, self.ap_comp):
                 self._ack(msg)
@@ -126,7 +124,7 @@ class MavlinkNode:
                 getattr(self, "_" + mtype.lower())(conn, msg)
         elif mtype in ("COMMAND_LONG", "COMMAND_INT"):
             if self._for_me(msg):
-                self.counters.inc("commands_rx")
+                self._counters.inc("commands_rx")
                 conn.mav.command_ack_send(msg.command, mavlink.MAV_RESULT_UNSUPPORTED, 0, 0, src_sys, src_comp)
         elif mtype == "SET_POSITION_TARGET_LOCAL_NED":
             if self._for_me(msg):
@@ -146,7 +144,7 @@ class MavlinkNode:
         stamp_ms = getattr(msg, "time_boot_ms", -1)
         if self.lockstep:
             if stamp_ms == self.last_stamp_ms:
-                self.duplicate_sample = True
+                self.validator.duplicate = True
                 return
             t = stamp_ms / 1000.0
         else:
@@ -154,7 +152,6 @@ class MavlinkNode:
         reason = self.validator.offer(t, z, stamp_ms)
         if reason is None:
             self.last_stamp_ms = stamp_ms
-            self.fresh_sample = True
         elif reason not in self._logged_kinds:
             self._logged_kinds.add(reason)
             log.warning("depth sample rejected (%s): %r m from %s (further ones counted)", reason, z, mtype)
@@ -214,8 +211,25 @@ class MavlinkNode:
         for c in self.links:
             c.mav.statustext_send(severity, text[:50].encode())
 
+    # -- the Transport and ActuatorSink roles ------------------------------------------
+    def send_commands(self, ballast_cmd: int, pwm_cmd: int, t_s: float, force: bool = False) -> None:
+        self.send_thrusters(pwm_cmd)
+        self.send_ballast(ballast_cmd, t_s, force=force)
+
+    def check(self, t_s: float) -> None:
+        self.check_acks(t_s)
+
+    def on_event(self, kind: str, text: str, severity: str = "info") -> None:
+        if kind in ("failsafe_entered", "failsafe_cleared", "stop", "setpoint_refused"):
+            sev = {"critical": mavlink.MAV_SEVERITY_CRITICAL, "warning": mavlink.MAV_SEVERITY_WARNING}.get(
+                severity, mavlink.MAV_SEVERITY_NOTICE)
+            self.statustext(sev, text)
+
+    def counters(self) -> dict:
+        return dict(self._counters)
+
     def send_thrusters(self, pwm_pct: int) -> None:
-        ch = override_channels(self.thruster_channels, pwm_pct_to_us(pwm_pct))
+        ch = override_channels(self.thruster_channels, pwm_pct_to_us(self._pwm_sign * pwm_pct))
         self.ap.mav.rc_channels_override_send(self.ap_sys, self.ap_comp, *ch)
 
     def release_thrusters(self) -> None:
@@ -246,9 +260,13 @@ class MavlinkNode:
                                   b["servo"], us, 0, 0, 0, 0, 0)
             self.pending_acks.append((mavlink.MAV_CMD_DO_SET_SERVO, now_s + b["ack_timeout_s"],
                                       f"servo {b['servo']}={us}"))
+        if self.ap_heartbeat_t is None:
+            # Nobody there yet: nothing can answer.  Sent anyway (it costs nothing),
+            # but an unanswered command only counts once the autopilot has spoken.
+            self.pending_acks.clear()
         if len(self.pending_acks) > 64:           # bounded: the oldest are given up
             self.pending_acks.popleft()
-            self.counters.inc("ack_missing")
+            self._counters.inc("ack_missing")
         self.ballast_sent = cmd
         self.ballast_sent_t = now_s
         return True
@@ -258,19 +276,19 @@ class MavlinkNode:
             if cmd == msg.command:
                 del self.pending_acks[i]
                 if msg.result == mavlink.MAV_RESULT_ACCEPTED:
-                    self.counters.inc("ack_accepted")
+                    self._counters.inc("ack_accepted")
                 else:
-                    self.counters.inc("ack_refused")
+                    self._counters.inc("ack_refused")
                     self.ack_problems += 1
                     name = mavlink.enums["MAV_RESULT"][msg.result].name if msg.result in mavlink.enums["MAV_RESULT"] else msg.result
                     self._report_ack(f"ballast {what} refused: {name}")
                 return
-        self.counters.inc("ack_unexpected")
+        self._counters.inc("ack_unexpected")
 
     def check_acks(self, now_s: float) -> None:
         while self.pending_acks and self.pending_acks[0][1] < now_s:
             _, _, what = self.pending_acks.popleft()
-            self.counters.inc("ack_missing")
+            self._counters.inc("ack_missing")
             self.ack_problems += 1
             self._report_ack(f"ballast {what}: no COMMAND_ACK")
 

@@ -209,8 +209,14 @@ def test_bad_daemon_config_is_refused_with_the_place(tmp_path, overrides, words)
         assert w in msg, (w, msg)
 
 
-def test_missing_mavlink_section_is_refused(tmp_path):
+def test_a_mavlink_depth_source_without_a_mavlink_link_is_refused(tmp_path):
     f = tmp_path / "c.toml"
     f.write_text("[depth]\nsource = \"VFR_HUD\"\n")
-    with pytest.raises(ConfigError, match=r"missing required section \[mavlink\]"):
+    with pytest.raises(ConfigError, match=r"source = 'VFR_HUD' needs a MAVLink link"):
+        DaemonConfig(f)
+
+
+def test_actuators_on_a_bus_that_is_not_configured_are_refused(tmp_path):
+    f = write_config(tmp_path / "d.toml", mavlink={"endpoint": ""}, depth={"source": "CAN"})
+    with pytest.raises(ConfigError, match=r"actuators = \"mavlink\" needs a MAVLink link"):
         DaemonConfig(f)

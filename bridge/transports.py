@@ -1,0 +1,74 @@
+"""The small interfaces the loop talks to, and the factory that builds them from config.
+
+The loop does not know which bus it talks to (as python-can puts every
+adapter behind BusABC).  Three roles:
+
+- a depth source offers samples to the shared DepthValidator (the loop
+  only ever reads ``validator.latest``);
+- an actuator sink turns (ballast_cmd, pwm_cmd) into frames or messages;
+- a telemetry sink receives one record per tick and the daemon's events.
+
+A transport may play several roles (the MAVLink node is all three).  Its
+inputs are either file descriptors the loop select()s on between ticks
+(``fds``), or its own receive thread started by ``start`` (python-can's
+socketcand client and Zenoh deliver that way); in both cases the loop
+thread never waits on it beyond its deadline.
+"""
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from typing import Callable, NamedTuple
+
+
+class TickRecord(NamedTuple):
+    """What one tick did: the telemetry record's content."""
+
+    t_s: float
+    setpoint_m: float
+    depth_m: float | None          # the sample used (None: no usable sample)
+    out: object | None             # controller.ControlOutput, or None when not in control
+    ballast_cmd: int
+    pwm_cmd: int
+    failsafe: str | None           # the action in force, or None
+    sample_age_s: float | None
+    lateness_s: float
+
+
+class Transport(ABC):
+    """Life cycle and inputs of anything on a bus."""
+
+    name = "transport"
+    vehicle_heard_t: float | None = None    # last time the vehicle itself was heard (liveness)
+
+    def fds(self) -> dict[int, Callable[[], None]]:
+        """File descriptors to wait on, each with the handler that drains it."""
+        return {}
+
+    def start(self) -> None:
+        """Start receive threads, if the transport needs any."""
+
+    def on_tick(self, rec: TickRecord) -> None:
+        """Called after every tick (telemetry sinks publish here; must not block)."""
+
+    def on_event(self, kind: str, text: str, severity: str = "info") -> None:
+        """A state change: failsafe entry/exit, parameter or setpoint change, start, stop."""
+
+    def counters(self) -> dict:
+        return {}
+
+    def close(self) -> None:
+        """Release sockets and threads; called last, on every exit path."""
+
+
+class ActuatorSink(ABC):
+    @abstractmethod
+    def send_commands(self, ballast_cmd: int, pwm_cmd: int, t_s: float, force: bool = False) -> None:
+        """Send the quantised commands of one tick."""
+
+    def check(self, t_s: float) -> None:
+        """Periodic bookkeeping (acknowledgements, counters)."""
+
+    def send_neutral(self) -> None:
+        """Thrusters neutral, ballast stopped: the safe state."""
+        self.send_commands(0, 0, math.inf, force=True)
