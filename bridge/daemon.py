@@ -100,6 +100,7 @@ class Daemon:
         self.last_setpoint_m = float("nan")
         self.mission_t0: float | None = None      # the setpoint profile's t = 0: the first valid sample
         self._tick_listeners = [t for t in self.transports if type(t).on_tick is not Transport.on_tick]
+        self._servicers = [t for t in self.transports if type(t).service is not Transport.service]
         self._trace = open(trace_path, "w") if trace_path else None
         if self._trace:
             self._trace.write(",".join(TRACE_COLUMNS) + "\n")
@@ -145,14 +146,24 @@ class Daemon:
             if self.setpoint.source in ("fixed", "mavlink"):
                 self.setpoint.external_m = self.setpoint.clamp(sp["depth_m"])
 
-    def external_setpoint(self, depth_m: float) -> None:
-        if self.setpoint.source != "mavlink":
-            log.warning("external setpoint %.2f m ignored: [setpoint] source is %r", depth_m, self.setpoint.source)
-            self.event("setpoint_refused", f"setpoint ignored: source is {self.setpoint.source}", "warning")
-            return
+    def external_setpoint(self, depth_m: float, origin: str = "mavlink") -> tuple[bool, float, str]:
+        """A setpoint from a bus: taken only from the source the config names, clamped to its limits.
+
+        Call it from the loop thread (a transport with its own threads queues
+        the command and applies it in ``service``).  Returns (accepted, depth
+        in force, reason)."""
+        if self.setpoint.source != origin:
+            reason = f"setpoint from {origin} ignored: [setpoint] source is {self.setpoint.source}"
+            log.warning("%s (%.2f m)", reason, depth_m)
+            self.event("setpoint_refused", reason, "warning")
+            return False, self.last_setpoint_m, reason
+        if not math.isfinite(depth_m):
+            return False, self.last_setpoint_m, f"setpoint {depth_m} is not a finite depth"
         z, clamped = self.setpoint.set_external(depth_m)
-        log.info("setpoint: %.2f m%s", z, f" (clamped from {depth_m:.2f})" if clamped else "")
-        self.event("setpoint", f"setpoint {z:.2f} m" + (f" (clamped from {depth_m:.2f})" if clamped else ""))
+        note = f" (clamped from {depth_m:.2f} to [{self.setpoint.min_m:g}, {self.setpoint.max_m:g}])" if clamped else ""
+        log.info("setpoint from %s: %.2f m%s", origin, z, note)
+        self.event("setpoint", f"setpoint {z:.2f} m from {origin}{note}")
+        return True, z, "clamped" if clamped else "ok"
 
     def event(self, kind: str, text: str, severity: str = "info") -> None:
         for t in self.transports:
@@ -272,6 +283,8 @@ class Daemon:
 
     def tick(self, t_s: float, lateness_s: float) -> None:
         self.ticks += 1
+        for t in self._servicers:
+            t.service(t_s)
         self.lateness.append(lateness_s)
         if lateness_s > self.max_lateness_s:
             self.max_lateness_s = lateness_s

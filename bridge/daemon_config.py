@@ -9,7 +9,7 @@ from .failsafe import ACTIONS, FailsafeConfig
 
 DEPTH_SOURCES = ("SCALED_PRESSURE2", "GLOBAL_POSITION_INT", "VFR_HUD", "CAN")
 ACTUATOR_SINKS = ("mavlink", "can")
-SETPOINT_SOURCES = ("fixed", "profile", "paper", "mavlink")
+SETPOINT_SOURCES = ("fixed", "profile", "paper", "mavlink", "zenoh")
 
 MAVLINK = Section("mavlink", (
     Key("endpoint", str, "", doc="link to the autopilot, e.g. udpout:127.0.0.1:14551 (\"\": no MAVLink)"),
@@ -119,6 +119,8 @@ class DaemonConfig:
         b = r["ballast"]
         if b["method"] == "relay" and b["valve_relay"] == b["pump_relay"]:
             raise ConfigError(f"{src}: [ballast] valve_relay and pump_relay are both {b['valve_relay']}")
+        if r["setpoint"]["source"] == "zenoh" and not r["zenoh"]["enabled"]:
+            raise ConfigError(f"{src}: [setpoint] source = \"zenoh\" needs [zenoh] enabled = true")
         if not r["mavlink"]["endpoint"]:
             if r["depth"]["source"] != "CAN":
                 raise ConfigError(f"{src}: [depth] source = {r['depth']['source']!r} needs a MAVLink link, "
@@ -126,7 +128,7 @@ class DaemonConfig:
             if r["outputs"]["actuators"] == "mavlink":
                 raise ConfigError(f"{src}: [outputs] actuators = \"mavlink\" needs a MAVLink link, "
                                   f"but [mavlink] endpoint is empty")
-            if r["setpoint"]["source"] == "mavlink":
+            if r["setpoint"]["source"] == "mavlink" and not r["mavlink"]["endpoint"]:
                 raise ConfigError(f"{src}: [setpoint] source = \"mavlink\" needs a MAVLink link")
         f = r["failsafe"]
         self.failsafe = FailsafeConfig(

@@ -48,6 +48,10 @@ class Transport(ABC):
     def start(self) -> None:
         """Start receive threads, if the transport needs any."""
 
+    def service(self, t_s: float) -> None:
+        """Called in the loop thread at the start of every tick: apply what a receive
+        thread queued (frames, commands from shore).  Must be quick and never block."""
+
     def on_tick(self, rec: TickRecord) -> None:
         """Called after every tick (telemetry sinks publish here; must not block)."""
 
