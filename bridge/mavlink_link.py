@@ -17,6 +17,8 @@ import socket
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
+DIALECT = "ardupilotmega"       # common.xml plus ArduPilot's messages; one dialect for both ends
+mavutil.set_dialect(DIALECT)
 mavlink = mavutil.mavlink
 
 PWM_NEUTRAL_US = 1500
@@ -92,8 +94,9 @@ def ballast_to_servo_us(cmd: int, eject_us: int, stop_us: int, inject_us: int) -
 
 
 def servo_us_to_ballast(us: int, eject_us: int, stop_us: int, inject_us: int) -> int:
-    """The nearest of the three configured PWM levels."""
-    return min(((abs(us - inject_us), 1), (abs(us - stop_us), 0), (abs(us - eject_us), -1)))[1]
+    """The nearest of the three configured PWM levels; half-way goes to stop."""
+    return min(((abs(us - stop_us), 0), (abs(us - inject_us), 1), (abs(us - eject_us), -1)),
+               key=lambda x: x[0])[1]
 
 
 # --- connections -------------------------------------------------------------------
@@ -145,7 +148,7 @@ def connect(endpoint: str, source_system: int, source_component: int):
     try:
         conn = mavutil.mavlink_connection(endpoint, source_system=source_system,
                                           source_component=source_component,
-                                          dialect="ardupilotmega", autoreconnect=True)
+                                          dialect=DIALECT, autoreconnect=True)
     except OSError as e:
         raise EndpointError(f"endpoint {endpoint!r}: {e.strerror or e}") from None
     conn.mav.robust_parsing = True

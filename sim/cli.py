@@ -13,7 +13,7 @@ from bridge.config import ConfigError
 def _fmt_table(rows: dict[str, dict[str, float]]) -> str:
     keys = ["rms_error_m", "max_abs_error_m", "final_error_m", "thruster_impulse_n_s",
             "thruster_u2_squared_n2_s", "pwm_changes", "ballast_changes", "final_tank_kg",
-            "mean_abs_pwm_last10pct"]
+            "mean_abs_pwm_last10pct", "mean_tank_kg_last_half", "depth_p2p_last_half_m"]
     head = "| figure | " + " | ".join(rows) + " |\n|---|" + "---|" * len(rows) + "\n"
     body = ""
     for k in keys:

@@ -35,7 +35,8 @@ def fly(out: Path, scenario: str = "paper-neutral", speedup: float = 10.0, quiet
         {"source": "fixed", "depth_m": scn.setpoint(0.0)}
     overrides = {"mavlink": {"endpoint": f"udpout:127.0.0.1:{port}"}, "setpoint": setpoint,
                  "controller": {"allocation": scn.allocation},
-                 "log": {"summary_period_s": max(10.0, scn.duration_s / 10)}}
+                 "log": {"summary_period_s": max(10.0, scn.duration_s / 10)},
+                 "failsafe": {"startup_timeout_s": 10.0}}
     for sec, keys in (extra_bridge or {}).items():
         overrides.setdefault(sec, {}).update(keys)
     tmp = Path(tempfile.mkdtemp(prefix="depth-demo-"))
@@ -60,17 +61,13 @@ def fly(out: Path, scenario: str = "paper-neutral", speedup: float = 10.0, quiet
         if vehicle.poll() is not None:
             raise RuntimeError("the simulated vehicle did not start:\n" + (tmp / "vehicle.log").read_text())
         bridge = start(bargs, log_path=None if not quiet else tmp / "bridge.log")
+        # Progress: the daemon's own log (a summary line every tenth of the run).
         t0 = time.monotonic()
-        expect = scn.duration_s / speedup if not lockstep else None
+        expect = scn.duration_s / speedup if not lockstep else 60.0
         while bridge.poll() is None:
-            time.sleep(0.5)
-            if not quiet and expect:
-                done = min(1.0, (time.monotonic() - t0) / expect)
-                print(f"\r[{'#' * int(done * 30):30s}] {done * 100:3.0f} %", end="", file=sys.stderr, flush=True)
-            if expect and time.monotonic() - t0 > 3 * expect + 30:
+            time.sleep(0.2)
+            if time.monotonic() - t0 > 3 * expect + 30:
                 raise RuntimeError("the daemon did not finish in time")
-        if not quiet:
-            print(file=sys.stderr)
         brc = bridge.returncode
     finally:
         if bridge is not None:

@@ -19,6 +19,7 @@ def figures(trace: dict[str, np.ndarray], dt_s: float, alpha2_n: float) -> dict[
     u2_applied = alpha2_n * pwm
     n = len(err)
     tail = max(1, n // 10)
+    half = slice(n // 2, None)
     return {
         "duration_s": float(n * dt_s),
         "rms_error_m": float(np.sqrt(np.mean(err ** 2))),
@@ -30,5 +31,7 @@ def figures(trace: dict[str, np.ndarray], dt_s: float, alpha2_n: float) -> dict[
         "ballast_changes": int(np.count_nonzero(np.diff(ball))),
         "final_tank_kg": float(trace["tank_kg"][-1]),
         "mean_abs_pwm_last10pct": float(np.mean(np.abs(pwm[-tail:]))),
+        "mean_tank_kg_last_half": float(np.nanmean(trace["tank_kg"][half])) if np.any(np.isfinite(trace["tank_kg"][half])) else float("nan"),
+        "depth_p2p_last_half_m": float(np.nanmax(trace["depth_m"][half]) - np.nanmin(trace["depth_m"][half])),
         "saturated_fraction": float(np.mean(trace["saturated"])),
     }

@@ -57,6 +57,7 @@ from typing import Any
 
 import numpy as np
 
+from bridge.clock import Clock
 from bridge.config import ConfigError
 from bridge.mavlink_link import (EndpointError, ballast_to_servo_us, connect, depth_to_pressure_hpa,
                                  depth_to_relative_alt_mm, link_fd, mavlink, relays_to_ballast,
@@ -162,22 +163,6 @@ class VehicleOptions:
     trace_path: str | None = None
     initial_depth_m: float | None = None   # None: [sitl] initial_depth_m
     initial_tank_kg: float | None = None   # None: [sitl] initial_tank_kg
-
-
-class Clock:
-    """Simulated time running ``speedup`` times faster than the monotonic wall clock."""
-
-    def __init__(self, speedup: float, monotonic=time.monotonic):
-        self.speedup = float(speedup)
-        self._mono = monotonic
-        self.t0 = monotonic()
-
-    def now(self) -> float:
-        return (self._mono() - self.t0) * self.speedup
-
-    def wall_until(self, sim_t: float) -> float:
-        """Wall seconds from now until simulated time sim_t (0 if already past)."""
-        return max(0.0, self.t0 + sim_t / self.speedup - self._mono())
 
 
 def _as_int(x: float) -> int | None:
@@ -439,7 +424,7 @@ class SimVehicle:
             nxt = self._next_due()
             if dur is not None:
                 nxt = min(nxt, dur)
-            self._wait(min(clock.wall_until(nxt), 0.25))
+            self._wait(min(max(0.0, clock.wall_until(nxt)), 0.25))
 
     def _next_due(self) -> float:
         """The earliest event other than a physics step (physics is caught up lazily)."""
