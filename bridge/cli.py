@@ -24,7 +24,7 @@ def cmd_run(args) -> int:
     if args.speedup <= 0:
         raise ConfigError(f"--speedup {args.speedup}: must be positive")
     d = Daemon(cfg, speedup=args.speedup, lockstep=args.lockstep, duration_s=args.duration,
-               trace_path=args.trace)
+               trace_path=args.trace, log_dir=args.log_dir)
     return d.run()
 
 
@@ -50,6 +50,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="tick on each new depth sample: deterministic SITL runs")
     r.add_argument("--duration", type=float, default=None, help="stop after this much mission time (s)")
     r.add_argument("--trace", help="write one CSV row per tick to this file")
+    r.add_argument("--log-dir", help="flight log directory (overrides [log] dir)")
     r.add_argument("--verbose", "-v", action="store_true")
     r.set_defaults(func=cmd_run)
     c = sub.add_parser("check", help="check a config file and its endpoints, then exit")

@@ -53,7 +53,7 @@ FAILSAFE_CODES = {None: 0, "warn": 1, "neutral": 2, "surface": 3}
 
 class Daemon:
     def __init__(self, cfg: DaemonConfig, *, speedup: float = 1.0, lockstep: bool = False,
-                 duration_s: float | None = None, trace_path: str | None = None):
+                 duration_s: float | None = None, trace_path: str | None = None, log_dir: str | None = None):
         self.cfg = cfg
         self.clock = Clock(speedup)
         self.lockstep = lockstep
@@ -78,6 +78,14 @@ class Daemon:
             self.node.on_setpoint = self.external_setpoint
             self.transports.append(self.node)
         self.transports += build_extra_transports(cfg, self)
+        log_dir = log_dir if log_dir is not None else cfg["log"]["dir"]
+        self.flightlog = None
+        if log_dir:
+            from .flightlog import FlightLog
+            self.flightlog = FlightLog(log_dir, cfg["log"]["max_bytes"], cfg["log"]["flush_s"])
+            self.transports.append(self.flightlog)
+            if self.node is not None:
+                self.node.set_frame_sink(self.flightlog.frame)
         by_name = {t.name: t for t in self.transports}
         want = cfg["outputs"]["actuators"]
         if want not in by_name:

@@ -51,20 +51,63 @@ OUTPUTS = Section("outputs", (
     Key("actuators", str, "mavlink", choices=ACTUATOR_SINKS, doc="which bus carries the ballast and thruster commands"),
 ))
 
-# The CAN bus and its database (see the CAN issue); filled in by bridge/can_transport.py.
+# The CAN bus and its database (bridge/can_db.py, bridge/can_transport.py).  The frame layout
+# lives in the DBC; these keys say which bus, and which frame and signal carries what.
 CAN = Section("can", (
-    Key("interface", str, "socketcand", doc="any python-can interface"),
-    Key("channel", str, "can0"),
+    Key("interface", str, "socketcand", doc="any python-can interface: socketcand, socketcan, pcan, kvaser, ..."),
+    Key("channel", str, "vcan0", doc="vcan0 / can0 for socketcan; the bus a socketcand server serves"),
     Key("host", str, "127.0.0.1", doc="socketcand server (interface = socketcand)"),
-    Key("port", int, 29536, 1, 65535),
-    Key("bitrate", int, 500000, 10000, 1000000),
+    Key("port", int, 29536, 1, 65535, doc="socketcand server port"),
+    Key("bitrate", int, 500000, 10000, 1000000,
+        doc="passed to interfaces that set it (socketcan and socketcand buses are configured outside)"),
+    Key("bus_options", dict, {}, doc="further can.Bus keyword arguments, passed through (e.g. {fd = false})"),
+    Key("open_timeout_s", float, 2.0, 0.1, 30.0,
+        doc="opening the bus (probe, handshake) gives up after this; at start a refusing hub is retried this long"),
+    Key("reconnect_min_s", float, 0.2, 0.01, 60.0, doc="first retry after the bus is lost; doubles up to max"),
+    Key("reconnect_max_s", float, 5.0, 0.1, 600.0),
+    Key("rx_queue", int, 4096, 16, 1_000_000, doc="frames buffered between the receive thread and the loop"),
     Key("dbc_file", str, "auv.dbc", doc="the bus database, relative to this file's folder or config/"),
+    Key("counter_signal", str, "Counter", doc="the alive counter signal, in every frame used"),
+    Key("counter_resync_s", float, 1.0, 0.01, 60.0,
+        doc="after this long without a frame of an ID, its next counter value starts afresh"),
+    Key("depth_frame", str, "DEPTH", doc="frame carrying the depth (\"\": none)"),
+    Key("depth_signal", str, "Depth", doc="depth in m, or absolute pressure in Pa/hPa/mbar/kPa/bar (its DBC unit)"),
+    Key("depth_status_signal", str, "Status", doc="sensor status signal (\"\": none)"),
+    Key("depth_status_ok", int, 0, 0, 2**32, doc="the status value of a good sample"),
+    Key("ballast_frame", str, "BALLAST_CMD"),
+    Key("ballast_signal", str, "Ballast", doc="-1 eject, 0 stop, +1 inject"),
+    Key("thruster_frame", str, "THRUSTER_CMD"),
+    Key("thruster_signals", list, ["Bow", "Stern"], item_type=str, doc="one signed PWM % signal per vertical jet"),
+    Key("thruster_signs", list, [1, 1], -1, 1, item_type=int,
+        doc="per jet: +1 if a positive value pushes down, -1 if it pushes up"),
+    Key("status_frame", str, "VEHICLE_STATUS", doc="the vehicle's status: its liveness (\"\": none)"),
+    Key("status_tank_signal", str, "TankWater", doc="\"\": none"),
+    Key("status_ballast_signal", str, "Ballast", doc="\"\": none"),
+    Key("status_thruster_signals", list, ["Bow", "Stern"], item_type=str),
+    Key("heartbeat_frame", str, "BRIDGE_HEARTBEAT", doc="the daemon's heartbeat and state (\"\": none)"),
+    Key("heartbeat_period_s", float, 1.0, 0.0, 60.0, doc="mission seconds between heartbeats (0: every tick)"),
+    Key("heartbeat_state_signal", str, "State", doc="0 boot, 1 active, 2 failsafe, 3 stopped (\"\": none)"),
+    Key("heartbeat_failsafe_signal", str, "Failsafe", doc="0 none, 1 warn, 2 neutral, 3 surface (\"\": none)"),
+    Key("heartbeat_setpoint_signal", str, "Setpoint", doc="depth setpoint in m (\"\": none)"),
 ))
 
 # Telemetry to shore and commands from shore (see the Zenoh issue).
 ZENOH = Section("zenoh", (
     Key("enabled", bool, False),
     Key("vehicle", str, "auv1", doc="the vehicle's name in the key space auv/<vehicle>/..."),
+    Key("mode", str, None, choices=("client", "peer", "router"), nullable=True,
+        doc="Zenoh mode; omitted: the config file's, else client"),
+    Key("connect", list, None, item_type=str, nullable=True,
+        doc="endpoints to connect to; omitted: the config file's, else tcp/127.0.0.1:7447"),
+    Key("listen", list, None, item_type=str, nullable=True,
+        doc="endpoints to listen on; omitted: the config file's, else none"),
+    Key("config_file", str, "", doc="a Zenoh json5 config (auth, ACL, TLS), relative to this file's folder"),
+    Key("lease_s", float, 2.0, 0.5, 60.0, doc="transport lease: a frozen vehicle is noticed after this long"),
+    Key("multicast_scouting", bool, False, doc="discovery by UDP multicast (off: endpoints only)"),
+    Key("gossip", bool, False, doc="gossip scouting through routers (off: endpoints only)"),
+    Key("telemetry_rate_hz", float, 0.0, 0.0, 1000.0, doc="telemetry records per second; 0: one per tick"),
+    Key("queue_size", int, 256, 1, 100000, doc="records waiting for the publisher thread; the oldest is dropped"),
+    Key("commands", bool, False, doc="accept setpoint/hold/resume from shore (needs auth and ACL)"),
 ))
 
 BALLAST = Section("ballast", (
@@ -94,6 +137,9 @@ FAILSAFE = Section("failsafe", (
 
 LOG = Section("log", (
     Key("summary_period_s", float, 10.0, 0.5, 3600.0),
+    Key("dir", str, "", doc="flight log directory (\"\": none); relative to the working directory"),
+    Key("max_bytes", int, 50_000_000, 10_000, 10**12, doc="rotate a flight log file beyond this size"),
+    Key("flush_s", float, 0.5, 0.05, 1.0, doc="the flight log reaches the kernel at least this often"),
 ))
 
 SCHEMA = (MAVLINK, DEPTH, SETPOINT, THRUSTERS, OUTPUTS, BALLAST, FAILSAFE, LOG, CONTROLLER, ACTUATORS, CAN, ZENOH)
@@ -121,6 +167,9 @@ class DaemonConfig:
             raise ConfigError(f"{src}: [ballast] valve_relay and pump_relay are both {b['valve_relay']}")
         if r["setpoint"]["source"] == "zenoh" and not r["zenoh"]["enabled"]:
             raise ConfigError(f"{src}: [setpoint] source = \"zenoh\" needs [zenoh] enabled = true")
+        if r["zenoh"]["enabled"]:
+            from .zenoh_config import check_daemon_zenoh
+            check_daemon_zenoh(r, self.path)
         if not r["mavlink"]["endpoint"]:
             if r["depth"]["source"] != "CAN":
                 raise ConfigError(f"{src}: [depth] source = {r['depth']['source']!r} needs a MAVLink link, "
@@ -130,6 +179,9 @@ class DaemonConfig:
                                   f"but [mavlink] endpoint is empty")
             if r["setpoint"]["source"] == "mavlink" and not r["mavlink"]["endpoint"]:
                 raise ConfigError(f"{src}: [setpoint] source = \"mavlink\" needs a MAVLink link")
+        self.can_map = None
+        if r["depth"]["source"] == "CAN" or r["outputs"]["actuators"] == "can":
+            self.can_map = check_can(r, src)
         f = r["failsafe"]
         self.failsafe = FailsafeConfig(
             depth_timeout_s=r["depth"]["timeout_s"], depth_action=f["depth_action"],
@@ -140,3 +192,24 @@ class DaemonConfig:
 
     def __getitem__(self, section: str) -> dict[str, Any]:
         return self.raw[section]
+
+
+def check_can(r: dict, src: str):
+    """The [can] section and its DBC, checked at load: the CanMap, or ConfigError naming the key."""
+    from .can_db import CanMap
+    c = r["can"]
+    where = f"{src}: [can] "
+    if c["reconnect_min_s"] > c["reconnect_max_s"]:
+        raise ConfigError(f"{where}reconnect_min_s = {c['reconnect_min_s']} is above reconnect_max_s = "
+                          f"{c['reconnect_max_s']}")
+    roles = ["status", "heartbeat"]
+    if r["depth"]["source"] == "CAN":
+        if not c["depth_frame"]:
+            raise ConfigError(f"{where}depth_frame is empty, but [depth] source = \"CAN\"")
+        roles.append("depth")
+    if r["outputs"]["actuators"] == "can":
+        for key in ("ballast_frame", "thruster_frame"):
+            if not c[key]:
+                raise ConfigError(f"{where}{key} is empty, but [outputs] actuators = \"can\"")
+        roles += ["ballast", "thruster"]
+    return CanMap.from_config(c, where, src, roles=tuple(roles))

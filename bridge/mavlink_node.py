@@ -81,6 +81,14 @@ class MavlinkNode(Transport, ActuatorSink):
             log.warning("ignored %s: %s (further ones are counted, not logged)", kind, detail)
 
     # -- receive ----------------------------------------------------------------
+    def set_frame_sink(self, sink) -> None:
+        """Every frame sent or received goes to sink(bytes) as well (the flight log's .tlog)."""
+        self._frame_sink = sink
+        for c in self.links:
+            c.mav.set_send_callback(lambda m, s=sink: s(m.get_msgbuf()))
+
+    _frame_sink = None
+
     def fds(self):
         return {fd: (lambda c=conn: self._drain(c)) for fd, conn in self._fds.items()}
 
@@ -94,6 +102,8 @@ class MavlinkNode(Transport, ActuatorSink):
                 continue
             if msg is None:
                 break
+            if self._frame_sink is not None and msg.get_type() != "BAD_DATA":
+                self._frame_sink(msg.get_msgbuf())
             try:
                 self._dispatch(conn, msg)
             except Exception as e:          # a handler bug must not take the loop down
