@@ -14,6 +14,10 @@ def figures(trace: dict[str, np.ndarray], dt_s: float, alpha2_n: float) -> dict[
     held over each control period.
     """
     err = trace["setpoint_m"] - trace["depth_m"]
+    known = np.isfinite(err)            # a live run can have ticks without a usable sample
+    if not known.any():
+        raise ValueError("no tick of this trace has a depth")
+    err_k = err[known]
     pwm = trace["pwm_cmd"].astype(float)
     ball = trace["ballast_cmd"]
     u2_applied = alpha2_n * pwm
@@ -22,9 +26,10 @@ def figures(trace: dict[str, np.ndarray], dt_s: float, alpha2_n: float) -> dict[
     half = slice(n // 2, None)
     return {
         "duration_s": float(n * dt_s),
-        "rms_error_m": float(np.sqrt(np.mean(err ** 2))),
-        "max_abs_error_m": float(np.max(np.abs(err))),
-        "final_error_m": float(err[-1]),
+        "rms_error_m": float(np.sqrt(np.mean(err_k ** 2))),
+        "max_abs_error_m": float(np.max(np.abs(err_k))),
+        "final_error_m": float(err_k[-1]),
+        "ticks_without_depth": int(n - known.sum()),
         "thruster_impulse_n_s": float(np.sum(np.abs(u2_applied)) * dt_s),
         "thruster_u2_squared_n2_s": float(np.sum(u2_applied ** 2) * dt_s),
         "pwm_changes": int(np.count_nonzero(np.diff(pwm))),

@@ -82,6 +82,7 @@ def test_free_running_paper_neutral_matches_offline_figures(tmp_path, offline_ne
     live = live_figures(trace, summary, 0.1, vp.alpha2_n)
     off = offline_neutral.figures
     assert len(trace["t_s"]) >= 0.95 * 3000
+    assert live["ticks_without_depth"] <= 30          # a stale sample now and then on a loaded machine
     assert live["rms_error_m"] == pytest.approx(off["rms_error_m"], rel=0.15)
     assert live["max_abs_error_m"] == pytest.approx(off["max_abs_error_m"], rel=0.15)
     assert live["thruster_impulse_n_s"] == pytest.approx(off["thruster_impulse_n_s"], rel=0.25)
