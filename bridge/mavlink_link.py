@@ -155,6 +155,67 @@ def connect(endpoint: str, source_system: int, source_component: int):
     return conn
 
 
+# --- MAVLink 2 signing (pymavlink's own) ------------------------------------------
+
+# What must be signed when a key is set: anything that changes what the vehicle does.
+COMMAND_TYPES = frozenset({"COMMAND_LONG", "COMMAND_INT", "PARAM_SET", "SET_POSITION_TARGET_LOCAL_NED",
+                           "SET_POSITION_TARGET_GLOBAL_INT", "RC_CHANNELS_OVERRIDE", "MANUAL_CONTROL"})
+
+
+class SigningKeyError(ValueError):
+    """A signing key file that is missing, readable by others, or empty."""
+
+
+def load_signing_key(path: str) -> bytes:
+    """A 32-byte key from a file only its owner can read.
+
+    The file holds 64 hex digits (the key itself) or a passphrase, hashed
+    with SHA-256 as MAVProxy's ``signing key`` does.  The key is never logged.
+    """
+    import hashlib
+    import stat
+    try:
+        st = os.stat(path)
+    except OSError as e:
+        raise SigningKeyError(f"signing key file {path!r}: {e.strerror}") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise SigningKeyError(f"signing key file {path!r} is not a regular file")
+    if st.st_mode & 0o077:
+        raise SigningKeyError(f"signing key file {path!r} has mode {stat.S_IMODE(st.st_mode):o}: "
+                              f"others can read it; chmod 600 it")
+    with open(path, "rb") as f:
+        text = f.read().strip()
+    if not text:
+        raise SigningKeyError(f"signing key file {path!r} is empty")
+    try:
+        raw = bytes.fromhex(text.decode("ascii"))
+        if len(raw) == 32:
+            return raw
+    except (ValueError, UnicodeDecodeError):
+        pass
+    return hashlib.sha256(text).digest()
+
+
+def setup_signing(conn, key: bytes, allow_unsigned, on_refused) -> None:
+    """Sign what we send; accept unsigned (or wrongly signed) frames only where ``allow_unsigned(type)``.
+
+    pymavlink hands wrongly signed frames to the same callback as unsigned
+    ones, so the callback is strict: commands are never let through.
+    """
+    def cb(mav, msg_id) -> bool:
+        name = _msg_name(msg_id)
+        if name not in COMMAND_TYPES and allow_unsigned(name):
+            return True
+        on_refused(name)
+        return False
+    conn.setup_signing(key, sign_outgoing=True, allow_unsigned_callback=cb)
+
+
+def _msg_name(msg_id: int) -> str:
+    cls = mavlink.mavlink_map.get(msg_id)
+    return cls.msgname if cls is not None else f"MSG{msg_id}"
+
+
 def link_fd(conn) -> int | None:
     port = getattr(conn, "port", None)
     try:

@@ -15,9 +15,10 @@ import math
 import time
 from collections import deque
 
+from .config import ConfigError
 from .depth import DepthValidator
-from .transports import ActuatorSink, TickRecord, Transport
-from .mavlink_link import (RC_IGNORE, ballast_to_relays, ballast_to_servo_us, connect, link_fd, mavlink,
+from .transports import ActuatorSink, Transport
+from .mavlink_link import (RC_IGNORE, SigningKeyError, ballast_to_relays, load_signing_key, setup_signing, ballast_to_servo_us, connect, link_fd, mavlink,
                            override_channels, pressure_to_depth_m, pwm_pct_to_us, relative_alt_to_depth_m,
                            vfr_alt_to_depth_m)
 
@@ -53,6 +54,17 @@ class MavlinkNode(Transport, ActuatorSink):
         if m["gcs_endpoint"]:
             self.links.append(connect(m["gcs_endpoint"], self.sysid, self.compid))
         self._fds = {link_fd(c): c for c in self.links}
+        self.signing = bool(m["signing_key_file"])
+        if self.signing:
+            try:
+                key = load_signing_key(m["signing_key_file"])
+            except SigningKeyError as e:
+                self.close()
+                raise ConfigError(f"{cfg.path}: [mavlink] {e}") from None
+            unsigned_ok = m["accept_unsigned_telemetry"]
+            for c in self.links:
+                setup_signing(c, key, lambda name: unsigned_ok, self._refused_unsigned)
+            del key
         self._counters = Counters()
         self._logged_kinds: set[str] = set()
         self.ap_heartbeat_t: float | None = None
@@ -72,6 +84,14 @@ class MavlinkNode(Transport, ActuatorSink):
         self.ballast_sent_t = -math.inf
         self.pending_acks: deque = deque()
         self.ack_problems = 0
+
+    def _refused_unsigned(self, name: str) -> None:
+        self._counters.inc("unsigned_refused")
+        kind = "unsigned:" + name
+        if kind not in self._logged_kinds:
+            self._logged_kinds.add(kind)
+            log.warning("ignored unsigned or wrongly signed %s (further ones are counted)", name)
+            self.statustext(mavlink.MAV_SEVERITY_WARNING, f"unsigned {name} ignored")
 
     # -- logging bad input once per kind --------------------------------------
     def _bad(self, kind: str, detail: str) -> None:
@@ -98,7 +118,10 @@ class MavlinkNode(Transport, ActuatorSink):
             try:
                 msg = conn.recv_msg()
             except Exception as e:          # pymavlink raises on some malformed input
-                self._bad("decode_error", repr(e))
+                if "signature" in str(e).lower():
+                    self._counters.inc("bad_signature")
+                else:
+                    self._bad("decode_error", repr(e))
                 continue
             if msg is None:
                 break

@@ -1,0 +1,86 @@
+"""MAVLink 2 signing: with a key the daemon signs, and obeys only signed commands."""
+import hashlib
+import os
+import time
+
+import pytest
+
+from bridge.config import ConfigError
+from bridge.daemon_config import DaemonConfig
+from bridge.mavlink_link import SigningKeyError, load_signing_key, mavlink
+from sim import sitl
+from tests.conftest import recv_until
+from tests.test_daemon_sitl import bridge_cfg, wait_daemon
+
+pytestmark = pytest.mark.integration
+KEY_HEX = "5a" * 32
+
+
+def key_file(tmp_path, text=KEY_HEX, mode=0o600):
+    f = tmp_path / "mav.key"
+    f.write_text(text)
+    os.chmod(f, mode)
+    return f
+
+
+def test_key_file_rules(tmp_path):
+    assert load_signing_key(str(key_file(tmp_path))) == bytes.fromhex(KEY_HEX)
+    assert load_signing_key(str(key_file(tmp_path, "my passphrase"))) == hashlib.sha256(b"my passphrase").digest()
+    with pytest.raises(SigningKeyError, match="chmod 600"):
+        load_signing_key(str(key_file(tmp_path, mode=0o644)))
+    with pytest.raises(SigningKeyError, match="empty"):
+        load_signing_key(str(key_file(tmp_path, "")))
+    with pytest.raises(SigningKeyError, match="No such file"):
+        load_signing_key(str(tmp_path / "none"))
+
+
+def test_a_world_readable_key_is_refused_at_start(tmp_path):
+    from bridge.daemon import Daemon
+    f = key_file(tmp_path, mode=0o644)
+    cfg = DaemonConfig(bridge_cfg(tmp_path, sitl.free_udp_port(), mavlink={"signing_key_file": str(f)}))
+    with pytest.raises(ConfigError) as e:
+        Daemon(cfg)
+    assert "signing_key_file" in str(e.value) or "signing key file" in str(e.value)
+    assert KEY_HEX not in str(e.value)
+
+
+def _set(gcs, name, value, texts=None):
+    """PARAM_SET, then the PARAM_VALUE answer (or None); STATUSTEXTs seen meanwhile go to texts."""
+    gcs.mav.param_set_send(255, 191, name.encode(), value, mavlink.MAV_PARAM_TYPE_REAL32)
+
+    def pred(m):
+        if m.get_type() == "STATUSTEXT" and texts is not None:
+            texts.append(m.text)
+        return m.get_type() == "PARAM_VALUE" and m.param_id == name
+    return recv_until(gcs, pred, 1.5)
+
+
+def test_only_signed_commands_are_obeyed(procs, tmp_path, mav_client):
+    port, gport = sitl.free_udp_port(), sitl.free_udp_port()
+    procs.vehicle(port, "--initial-depth", "3")
+    f = key_file(tmp_path)
+    cfg = bridge_cfg(tmp_path, port, setpoint={"source": "fixed", "depth_m": 3.0},
+                     mavlink={"gcs_endpoint": f"udpin:127.0.0.1:{gport}", "signing_key_file": str(f)})
+    procs.bridge(cfg)
+    # An unsigned GCS: its heartbeats are telemetry (accepted), its PARAM_SET is not.
+    plain = mav_client(f"udpout:127.0.0.1:{gport}")
+    hb = wait_daemon(plain)
+    assert hb is not None
+    texts = []
+    assert _set(plain, "CTL_K_PI", 0.3, texts) is None
+    assert "unsigned PARAM_SET ignored" in texts
+    # A GCS with the wrong key: refused too.
+    wrong = mav_client(f"udpout:127.0.0.1:{gport}", compid=191 - 1)
+    wrong.setup_signing(b"\x01" * 32, sign_outgoing=True)
+    wait_daemon(wrong)
+    assert _set(wrong, "CTL_K_PI", 0.3) is None
+    # The right key: obeyed.
+    good = mav_client(f"udpout:127.0.0.1:{gport}", compid=189)
+    good.setup_signing(bytes.fromhex(KEY_HEX), sign_outgoing=True)
+    hb = wait_daemon(good)
+    assert hb is not None and hb.get_signed()          # what the daemon sends is signed
+    m = _set(good, "CTL_K_PI", 0.3)
+    assert m is not None and m.param_value == pytest.approx(0.3)
+    log = procs.log("bridge")
+    assert KEY_HEX not in log
+    assert "ignored unsigned or wrongly signed PARAM_SET" in log
