@@ -18,6 +18,9 @@ MAVLINK = Section("mavlink", (
     Key("component_id", int, 191, 1, 255, doc="MAV_COMP_ID_ONBOARD_COMPUTER"),
     Key("autopilot_system_id", int, 1, 1, 255),
     Key("autopilot_component_id", int, 1, 0, 255),
+    Key("signing_key_file", str, "", doc="MAVLink 2 signing key (64 hex digits or a passphrase), mode 600 (\"\": off)"),
+    Key("accept_unsigned_telemetry", bool, True,
+        doc="with a key: still accept unsigned telemetry (heartbeats, depth); commands must always be signed"),
 ))
 
 DEPTH = Section("depth", (
@@ -84,6 +87,7 @@ CAN = Section("can", (
     Key("status_tank_signal", str, "TankWater", doc="\"\": none"),
     Key("status_ballast_signal", str, "Ballast", doc="\"\": none"),
     Key("status_thruster_signals", list, ["Bow", "Stern"], item_type=str),
+    Key("status_timeout_signal", str, "TimedOut", doc="1: jets neutral, commands timed out (\"\": none)"),
     Key("heartbeat_frame", str, "BRIDGE_HEARTBEAT", doc="the daemon's heartbeat and state (\"\": none)"),
     Key("heartbeat_period_s", float, 1.0, 0.0, 60.0, doc="mission seconds between heartbeats (0: every tick)"),
     Key("heartbeat_state_signal", str, "State", doc="0 boot, 1 active, 2 failsafe, 3 stopped (\"\": none)"),
