@@ -216,6 +216,32 @@ def _msg_name(msg_id: int) -> str:
     return cls.msgname if cls is not None else f"MSG{msg_id}"
 
 
+def is_datagram(conn) -> bool:
+    return isinstance(conn, mavutil.mavudp)
+
+
+def recv_datagram(conn) -> tuple[list, int] | None:
+    """The messages of the next UDP datagram, each datagram parsed on its own.
+
+    pymavlink's parser keeps a partial frame across reads, which suits a
+    serial stream but lets one truncated datagram swallow the valid frames
+    of the next.  Here the bytes a datagram leaves unfinished are dropped.
+    Returns (messages, bytes dropped), or None when nothing is waiting.
+    """
+    data = conn.recv()
+    if not data:
+        return None
+    mav = conn.mav
+    msgs = mav.parse_buffer(data) or []
+    dropped = len(mav.buf) - mav.buf_index
+    if dropped:
+        mav.buf = bytearray()
+        mav.buf_index = 0
+    for m in msgs:
+        conn.post_message(m)
+    return msgs, dropped
+
+
 def link_fd(conn) -> int | None:
     port = getattr(conn, "port", None)
     try:

@@ -18,7 +18,7 @@ from collections import deque
 from .config import ConfigError
 from .depth import DepthValidator
 from .transports import ActuatorSink, Transport
-from .mavlink_link import (RC_IGNORE, SigningKeyError, ballast_to_relays, load_signing_key, setup_signing, ballast_to_servo_us, connect, link_fd, mavlink,
+from .mavlink_link import (RC_IGNORE, SigningKeyError, is_datagram, recv_datagram, ballast_to_relays, load_signing_key, setup_signing, ballast_to_servo_us, connect, link_fd, mavlink,
                            override_channels, pressure_to_depth_m, pwm_pct_to_us, relative_alt_to_depth_m,
                            vfr_alt_to_depth_m)
 
@@ -114,23 +114,37 @@ class MavlinkNode(Transport, ActuatorSink):
 
     def _drain(self, conn) -> None:
         """Handle what this link has received, bounded per pass so a flood cannot hold a tick."""
-        for _ in range(DRAIN_MAX):
+        datagrams = is_datagram(conn)
+        handled = 0
+        while handled < DRAIN_MAX:
             try:
-                msg = conn.recv_msg()
+                if datagrams:
+                    got = recv_datagram(conn)
+                    if got is None:
+                        break
+                    msgs, dropped = got
+                    if dropped:
+                        self._bad("truncated", f"{dropped} bytes of an unfinished frame")
+                else:
+                    msg = conn.recv_msg()
+                    if msg is None:
+                        break
+                    msgs = [msg]
             except Exception as e:          # pymavlink raises on some malformed input
                 if "signature" in str(e).lower():
                     self._counters.inc("bad_signature")
                 else:
                     self._bad("decode_error", repr(e))
+                handled += 1
                 continue
-            if msg is None:
-                break
-            if self._frame_sink is not None and msg.get_type() != "BAD_DATA":
-                self._frame_sink(msg.get_msgbuf())
-            try:
-                self._dispatch(conn, msg)
-            except Exception as e:          # a handler bug must not take the loop down
-                self._bad("handler_error", f"{msg.get_type()}: {e!r}")
+            for msg in msgs:
+                handled += 1
+                if self._frame_sink is not None and msg.get_type() != "BAD_DATA":
+                    self._frame_sink(msg.get_msgbuf())
+                try:
+                    self._dispatch(conn, msg)
+                except Exception as e:      # a handler bug must not take the loop down
+                    self._bad("handler_error", f"{msg.get_type()}: {e!r}")
 
     def _dispatch(self, conn, msg) -> None:
         mtype = msg.get_type()

@@ -220,3 +220,31 @@ def test_actuators_on_a_bus_that_is_not_configured_are_refused(tmp_path):
     f = write_config(tmp_path / "d.toml", mavlink={"endpoint": ""}, depth={"source": "CAN"})
     with pytest.raises(ConfigError, match=r"actuators = \"mavlink\" needs a MAVLink link"):
         DaemonConfig(f)
+
+
+def test_a_truncated_datagram_does_not_swallow_the_next():
+    """Each UDP datagram is parsed on its own (pymavlink alone would carry the partial frame over)."""
+    import socket as so
+    from bridge.mavlink_link import connect, recv_datagram
+    from sim.sitl import free_udp_port
+    port = free_udp_port()
+    rx = connect(f"udpin:127.0.0.1:{port}", 1, 1)
+    tx = connect(f"udpout:127.0.0.1:{port}", 255, 190)
+    raw = so.socket(so.AF_INET, so.SOCK_DGRAM)
+    try:
+        raw.sendto(b"\xfd\x30", ("127.0.0.1", port))             # the start of a frame, and nothing more
+        tx.mav.heartbeat_send(6, 8, 0, 0, 0)
+        tx.mav.command_long_send(1, 1, 181, 0, 0, 1, 0, 0, 0, 0, 0)
+        import time
+        got, dropped = [], 0
+        end = time.monotonic() + 2
+        while time.monotonic() < end and len(got) < 2:
+            r = recv_datagram(rx)
+            if r:
+                got += [m.get_type() for m in r[0] if m.get_type() != "BAD_DATA"]
+                dropped += r[1]
+        assert got == ["HEARTBEAT", "COMMAND_LONG"] and dropped == 2
+    finally:
+        raw.close()
+        rx.close()
+        tx.close()
