@@ -32,6 +32,7 @@ if str(ROOT) not in sys.path:
 from controller.complementary import ComplementaryController  # noqa: E402
 from sim.scenarios import SCENARIOS, run  # noqa: E402
 from sim.vehicle_config import load_vehicle  # noqa: E402
+from bench.daemon_bench import bench_loop, bench_tick  # noqa: E402
 
 
 def _percentile(xs: list[float], q: float) -> float:
@@ -193,8 +194,10 @@ def bench_mission_24h(opts) -> dict:
 
 BENCHMARKS: dict[str, Callable[[argparse.Namespace], dict]] = {
     "step": bench_step,
+    "tick": bench_tick,
     "paper-neutral": bench_paper_neutral,
     "mission-24h": bench_mission_24h,
+    "loop": bench_loop,
 }
 
 
@@ -230,6 +233,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--neutral-repeats", type=int, default=7)
     ap.add_argument("--mission-hours", type=float, default=24.0)
     ap.add_argument("--mission-repeats", type=int, default=2)
+    ap.add_argument("--quick", action="store_true", help="short runs (a check of the bench itself, not figures)")
     return ap
 
 

@@ -53,8 +53,10 @@ FAILSAFE_CODES = {None: 0, "warn": 1, "neutral": 2, "surface": 3}
 
 class Daemon:
     def __init__(self, cfg: DaemonConfig, *, speedup: float = 1.0, lockstep: bool = False,
-                 duration_s: float | None = None, trace_path: str | None = None, log_dir: str | None = None):
+                 duration_s: float | None = None, trace_path: str | None = None, log_dir: str | None = None,
+                 stats_path: str | None = None):
         self.cfg = cfg
+        self.stats_path = stats_path
         self.clock = Clock(speedup)
         self.lockstep = lockstep
         self.duration_s = duration_s
@@ -413,7 +415,12 @@ class Daemon:
             self.event("stop", f"depth-bridge stopped ({self.stop_reason or 'exit'}): neutral", "notice")
         except Exception as e:
             log.error("could not report the stop: %r", e)
-        log.info("stopped (%s): %s", self.stop_reason or "exit", self.stats())
+        stats = self.stats()
+        log.info("stopped (%s): %s", self.stop_reason or "exit", stats)
+        if self.stats_path:
+            import json
+            with open(self.stats_path, "w") as f:
+                json.dump(stats | {"stop_reason": self.stop_reason, "period_s": self.period_s}, f, indent=1)
         if self._trace:
             self._trace.close()
         for t in reversed(self.transports):
