@@ -24,7 +24,7 @@ def cmd_run(args) -> int:
     if args.speedup <= 0:
         raise ConfigError(f"--speedup {args.speedup}: must be positive")
     d = Daemon(cfg, speedup=args.speedup, lockstep=args.lockstep, duration_s=args.duration,
-               trace_path=args.trace, log_dir=args.log_dir)
+               trace_path=args.trace, log_dir=args.log_dir, stats_path=args.stats)
     return d.run()
 
 
@@ -32,9 +32,13 @@ def cmd_check(args) -> int:
     from .daemon_config import DaemonConfig
     from .mavlink_link import check_endpoint
     cfg = DaemonConfig(args.config)
-    check_endpoint(cfg["mavlink"]["endpoint"])
+    if cfg["mavlink"]["endpoint"]:
+        check_endpoint(cfg["mavlink"]["endpoint"])
     if cfg["mavlink"]["gcs_endpoint"]:
         check_endpoint(cfg["mavlink"]["gcs_endpoint"])
+    if cfg.can_map is not None:                 # the CAN bus: opened (handshake included) and closed again
+        from .can_db import bus_config, open_bus
+        open_bus(bus_config(cfg["can"]), cfg["can"]["open_timeout_s"]).shutdown()
     print(f"{args.config}: ok ({cfg.controller.allocation}, {cfg.controller.rate_hz:g} Hz, "
           f"depth from {cfg['depth']['source']}, setpoint {cfg['setpoint']['source']})")
     return 0
@@ -51,6 +55,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--duration", type=float, default=None, help="stop after this much mission time (s)")
     r.add_argument("--trace", help="write one CSV row per tick to this file")
     r.add_argument("--log-dir", help="flight log directory (overrides [log] dir)")
+    r.add_argument("--stats", help="write the loop's statistics (timing, counters) as JSON here at exit")
     r.add_argument("--verbose", "-v", action="store_true")
     r.set_defaults(func=cmd_run)
     c = sub.add_parser("check", help="check a config file and its endpoints, then exit")
