@@ -23,6 +23,9 @@ def cmd_run(args) -> int:
     cfg = DaemonConfig(args.config)
     if args.speedup <= 0:
         raise ConfigError(f"--speedup {args.speedup}: must be positive")
+    if args.lockstep and cfg["depth"]["source"] == "CAN":
+        raise ConfigError(f"{args.config}: --lockstep needs the depth on MAVLink (CAN depth frames carry no "
+                          f"sample time); run free (--speedup) over CAN")
     d = Daemon(cfg, speedup=args.speedup, lockstep=args.lockstep, duration_s=args.duration,
                trace_path=args.trace, log_dir=args.log_dir, stats_path=args.stats)
     return d.run()

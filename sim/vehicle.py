@@ -163,6 +163,7 @@ class VehicleOptions:
     trace_path: str | None = None
     initial_depth_m: float | None = None   # None: [sitl] initial_depth_m
     initial_tank_kg: float | None = None   # None: [sitl] initial_tank_kg
+    can: "CanOptions | None" = None        # the CAN side (see VehicleCan); None: MAVLink only
 
 
 def _as_int(x: float) -> int | None:
@@ -215,6 +216,11 @@ class SimVehicle:
         self.plant = HeavePlant(vp, PlantState(depth_m=depth0, tank_kg=tank0), substeps=self.PLANT_SUBSTEPS)
         self.rng = np.random.default_rng(s["seed"])
         self.lockstep = opt.lockstep_hz is not None
+        self.can: VehicleCan | None = None
+        if opt.can is not None:
+            if self.lockstep and opt.can.roles:
+                raise ValueError("--lockstep works over MAVLink only: drop --can, or run free (--speedup)")
+            self.can = VehicleCan(self, opt.can)
 
         # applied commands
         self.pwm = 0                     # thruster, percent, positive down
@@ -274,6 +280,12 @@ class SimVehicle:
             if not parent.is_dir():
                 raise OutputError(f"cannot write the summary {self.opt.json_path}: no directory {parent}")
         conn = connect(self.endpoint, self.sysid, self.compid)
+        if self.can is not None:
+            try:
+                self.can.open()
+            except BaseException:
+                conn.close()
+                raise
         fd = link_fd(conn)
         if fd is None:
             conn.close()
@@ -321,6 +333,8 @@ class SimVehicle:
         return self.summary()
 
     def _finish(self) -> None:
+        if self.can is not None:
+            self.can.close()
         if self._trace_file is not None:
             try:
                 self._trace_file.close()
@@ -398,6 +412,7 @@ class SimVehicle:
                 "servo_outputs_sent": c["servo_outputs_sent"],
                 "late_passes": c["late_passes"],
             },
+            **({"can": self.can.summary()} if self.can is not None else {}),
         }
 
     # -- free-running --------------------------------------------------------------
@@ -594,6 +609,8 @@ class SimVehicle:
         mav = self.conn.mav
         mav.scaled_pressure2_send(ms, press, 0.0, 1500, 0)
         mav.global_position_int_send(ms, 0, 0, 0, rel, 0, 0, vz, 0)
+        if self.can is not None and self.can.depth_on:
+            self.can.send_depth(depth, nan)
         self.counts["depth_samples_sent"] += 1
 
     def _thruster_us(self) -> int:
@@ -614,6 +631,8 @@ class SimVehicle:
                 vals[ch - 1] = us
         self.conn.mav.servo_output_raw_send(int(round(t * 1e6)) & 0xFFFFFFFF, 0, *vals)
         self.counts["servo_outputs_sent"] += 1
+        if self.can is not None and not self._fault_active("heartbeat-loss", t):
+            self.can.send_status()
 
     def _heartbeat(self, t: float) -> None:
         if self._fault_active("heartbeat-loss", t):
@@ -643,6 +662,8 @@ class SimVehicle:
 
     def _drain(self, now: float | None) -> None:
         """Read up to MAX_DRAIN messages; now is the simulated time (None: lockstep)."""
+        if self.can is not None:
+            self.can.drain(self.sim_t if now is None else now)
         for _ in range(self.MAX_DRAIN):
             if self._stop:
                 return
@@ -790,6 +811,255 @@ class SimVehicle:
             log.log(level, fmt, *args)
 
 
+# --- the CAN side ------------------------------------------------------------------------
+
+CAN_ROLES = ("depth", "commands")
+
+
+def parse_can_roles(text: str) -> frozenset:
+    """--can ROLES: comma-separated depth, commands, or all."""
+    parts = {p.strip() for p in text.split(",") if p.strip()}
+    if parts == {"all"}:
+        return frozenset(CAN_ROLES)
+    bad = parts - set(CAN_ROLES)
+    if bad or not parts:
+        raise argparse.ArgumentTypeError(f"bad --can {text!r}: expected all, or a comma-separated list of "
+                                         f"{', '.join(CAN_ROLES)}")
+    return frozenset(parts)
+
+
+def parse_host_port(text: str) -> tuple[str, int]:
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise argparse.ArgumentTypeError(f"bad address {text!r}: expected HOST:PORT")
+    return host, int(port)
+
+
+def tcp_port(text: str) -> int:
+    if not text.isdigit() or not 0 <= int(text) < 65536:
+        raise argparse.ArgumentTypeError(f"bad port {text!r}: expected 0..65535 (0: any free port)")
+    return int(text)
+
+
+@dataclass
+class CanOptions:
+    roles: frozenset = frozenset()          # subset of CAN_ROLES; empty: host the hub only
+    hub_port: int | None = None             # host the socketcand hub on 127.0.0.1:PORT in this process
+    connect: tuple[str, int] | None = None  # socketcand server to join (default: own hub, or [can] host/port)
+    config_path: str | None = None          # TOML file with a [can] section (the daemon's file will do)
+    channel: str | None = None
+    thrust: str = "mean"                    # the plant's thrust: mean of the jets, or one jet's signal name
+
+
+class VehicleCan:
+    """The vehicle on CAN, with the daemon's codec (bridge.can_db) and mapping ([can] section).
+
+    Sends the depth frame (with the sensor's samples, faults included; a NaN
+    sample goes out with a FAULT status) and the vehicle status (at the sensor
+    rate; suppressed with the heartbeat-loss fault).  Honours ballast and
+    thruster command frames that pass every check (ID, DLC, ranges, alive
+    counter); the thruster command is an override like MAVLink's, neutralised
+    after [sitl] override_timeout_s without one.  The plant's 1-DoF thrust is
+    the mean of the jets (or one jet's).  Optionally hosts the socketcand hub.
+    """
+
+    def __init__(self, veh: "SimVehicle", opt: CanOptions):
+        from bridge.can_db import CanMap, Encoder, RxChecker, bus_config
+        from bridge.config import load_toml, validate
+        from bridge.daemon_config import CAN
+        self.veh, self.opt = veh, opt
+        src = opt.config_path or "[can] defaults"
+        doc = load_toml(opt.config_path) if opt.config_path else {}
+        c = validate({"can": doc.get("can", {})}, (CAN,), str(src))["can"]
+        if opt.channel:
+            c["channel"] = opt.channel
+        if opt.connect or opt.hub_port is not None:
+            host, port = opt.connect or ("127.0.0.1", opt.hub_port)
+            c.update(interface="socketcand", host=host, port=port)
+        self.cfg = c
+        self.map = CanMap.from_config(c, f"{src}: [can] ", opt.config_path)
+        self.depth_on = "depth" in opt.roles
+        self.commands_on = "commands" in opt.roles
+        rx = ("heartbeat",) + (("ballast", "thruster") if self.commands_on else ())
+        tx = ("status",) + (("depth",) if self.depth_on else ())
+        for role in rx + tx:
+            if self.map.get(role) is None and role != "heartbeat":
+                raise ConfigError(f"{src}: [can] {role}_frame is empty, but the vehicle needs it")
+        self.checker = RxChecker(self.map, rx, tx, c["counter_resync_s"])
+        self.encoder = Encoder()
+        jets = self.map.get("thruster").signals["jets"] if self.map.get("thruster") else []
+        names = [j.name for j in jets]
+        if opt.thrust != "mean" and opt.thrust not in names:
+            raise ConfigError(f"--can-thrust {opt.thrust!r}: expected mean or one of {', '.join(names)}")
+        self.jets_applied = [0] * len(jets)
+        self.jets_by_can = False
+        self.bus_kw = bus_config(c)
+        self.hub = None
+        self.link = None
+        self.counts = collections.Counter()
+        self._logged: set[str] = set()
+        self.daemon_heartbeat: dict | None = None
+
+    def open(self) -> None:
+        from bridge.can_db import CanLink
+        from .can_hub import CanHub
+        if self.opt.hub_port is not None:
+            try:
+                self.hub = CanHub("127.0.0.1", self.opt.hub_port).start()
+            except OSError as e:
+                raise EndpointError(f"CAN hub cannot listen on 127.0.0.1:{self.opt.hub_port}: "
+                                    f"{e.strerror or e}") from None
+        if not self.opt.roles:
+            return
+        veh = self.veh
+        c = self.cfg
+
+        def wake():
+            if veh._wake_w >= 0:
+                os.write(veh._wake_w, b"c")
+
+        self.link = CanLink(self.bus_kw, name="vehicle-can", rx_maxlen=c["rx_queue"],
+                            open_timeout_s=c["open_timeout_s"], reconnect_min_s=c["reconnect_min_s"],
+                            reconnect_max_s=c["reconnect_max_s"], on_rx=wake, logger=log)
+        try:
+            self.link.open(wait_s=c["open_timeout_s"])
+        except BaseException:
+            if self.hub is not None:
+                self.hub.stop()
+            raise
+        self.link.start()
+        log.info("CAN: %s on %s (%s)", " and ".join(sorted(self.opt.roles)), self.link.desc,
+                 self.map.dbc_path.name)
+
+    def close(self) -> None:
+        if self.link is not None:
+            self.link.close()
+        if self.hub is not None:
+            self.hub.stop()
+
+    def _once(self, key: str, fmt: str, *args) -> None:
+        if key not in self._logged:
+            self._logged.add(key)
+            log.warning(fmt, *args)
+
+    # -- sending ---------------------------------------------------------------------------
+    def _send(self, role: str, values: dict) -> None:
+        if self.link is None:
+            return
+        spec = self.map.get(role)
+        try:
+            msg = self.encoder.message(spec, values)
+        except Exception as e:
+            self.counts["encode_errors"] += 1
+            self._once("enc:" + role, "CAN: cannot encode %s %r: %s (counted)", spec.name, values, e)
+            return
+        self.link.send(msg)
+        self.counts[role + "_sent"] += 1
+
+    def send_depth(self, depth: float, nan: bool) -> None:
+        from bridge.can_db import clamp_to_signal
+        spec = self.map.get("depth")
+        veh = self.veh
+        sig = spec.signals["value"]
+        vals = {}
+        st = spec.signals.get("status")
+        if nan or not math.isfinite(depth):
+            v = clamp_to_signal(sig, 0.0)
+            if st is not None:            # a bad sample: the status the DBC calls FAULT (else any not-OK one)
+                bad = [k for k, n in (st.choices or {}).items() if "FAULT" in str(n).upper()]
+                vals[st.name] = bad[0] if bad else self.map.depth_status_ok + 1
+        else:
+            v = clamp_to_signal(sig, self.map.value_from_depth(depth, veh.surface_hpa, veh.vp.rho_kg_m3,
+                                                                veh.vp.g_m_s2))
+            if st is not None:
+                vals[st.name] = self.map.depth_status_ok
+        vals[sig.name] = v
+        self._send("depth", vals)
+
+    def send_status(self) -> None:
+        from bridge.can_db import clamp_to_signal
+        spec = self.map.get("status")
+        if spec is None or self.link is None:
+            return
+        veh = self.veh
+        vals = {}
+        if "tank" in spec.signals:
+            vals[spec.signals["tank"].name] = clamp_to_signal(spec.signals["tank"], veh.plant.state.tank_kg)
+        if "ballast" in spec.signals:
+            vals[spec.signals["ballast"].name] = veh.ballast
+        jets = spec.signals.get("jets", [])
+        applied = self.jets_applied if self.jets_by_can and veh.override_active else [veh.pwm] * len(jets)
+        if not veh.override_active:
+            applied = [0] * len(jets)
+        for sig, v in zip(jets, applied):
+            vals[sig.name] = clamp_to_signal(sig, round(v))
+        if "timed_out" in spec.signals:
+            vals[spec.signals["timed_out"].name] = int(not veh.override_active and veh.counts["override_timeouts"] > 0)
+        self._send("status", vals)
+
+    # -- receiving -------------------------------------------------------------------------
+    def drain(self, now: float) -> None:
+        from bridge.can_db import BadFrame
+        if self.link is None:
+            return
+        for _t, msg in self.link.drain(2048):
+            try:
+                role, values, lost = self.checker.check(msg, now)
+            except BadFrame as e:
+                self.counts["bad_" + e.reason] += 1
+                self._once("bad:" + e.reason, "CAN: ignored frame (%s): %s (further ones counted)", e.reason, e.detail)
+                continue
+            if lost:
+                self.counts[f"lost_{role}"] += lost
+            if role == "ballast":
+                self._on_ballast(values)
+            elif role == "thruster":
+                self._on_thruster(values, now)
+            elif role == "heartbeat":
+                if self.daemon_heartbeat is None:
+                    log.info("CAN: daemon heartbeat heard")
+                self.daemon_heartbeat = values
+                self.counts["heartbeats_received"] += 1
+            else:
+                self.counts["other_frames"] += 1
+
+    def _on_ballast(self, values: dict) -> None:
+        spec = self.map.get("ballast")
+        v = values[spec.signals["ballast"].name]
+        cmd = 1 if v > 0.5 else -1 if v < -0.5 else 0
+        self.counts["ballast_received"] += 1
+        self.veh._set_ballast("can", cmd, f"CAN {spec.name}")
+
+    def _on_thruster(self, values: dict, now: float) -> None:
+        spec = self.map.get("thruster")
+        veh = self.veh
+        jets = [sign * values[s.name] for s, sign in zip(spec.signals["jets"], self.map.thruster_signs)]
+        self.jets_applied = jets
+        self.jets_by_can = True
+        if self.opt.thrust == "mean":
+            pwm = sum(jets) / len(jets)
+        else:
+            pwm = jets[[s.name for s in spec.signals["jets"]].index(self.opt.thrust)]
+        pwm = int(pwm) if float(pwm).is_integer() else float(pwm)
+        self.counts["thruster_received"] += 1
+        if self.counts["thruster_received"] == 1:
+            log.info("first CAN thruster command (%s)", spec.describe())
+        if not veh.override_active and veh.counts["override_timeouts"]:
+            log.info("thruster commands resumed")
+        veh.override_active = True
+        veh.override_t = now
+        veh._set_pwm(max(-100, min(100, pwm)))
+
+    def summary(self) -> dict:
+        out = dict(self.counts)
+        if self.link is not None:
+            out["link"] = dict(self.link.counters)
+        if self.hub is not None:
+            out["hub"] = self.hub.summary()
+        out["jets_applied"] = list(self.jets_applied)
+        return out
+
+
 # --- the subcommand -----------------------------------------------------------------------
 
 def cmd_vehicle(args) -> int:
@@ -812,7 +1082,7 @@ def cmd_vehicle(args) -> int:
     opts = VehicleOptions(endpoint=args.endpoint, speedup=args.speedup, lockstep_hz=args.lockstep,
                           faults=tuple(args.fault or ()), duration_s=args.duration, json_path=args.json,
                           trace_path=args.trace, initial_depth_m=initial_depth,
-                          initial_tank_kg=args.initial_tank_kg)
+                          initial_tank_kg=args.initial_tank_kg, can=_can_options(args))
     try:
         veh = SimVehicle(vp, sitl, opts)
     except ValueError as e:          # ConfigError is a ValueError: both are "bad config/option"
@@ -837,3 +1107,13 @@ def cmd_vehicle(args) -> int:
         for s, h in old.items():
             signal.signal(s, h)
     return 0
+
+
+def _can_options(args) -> CanOptions | None:
+    roles = getattr(args, "can", None) or frozenset()
+    hub = getattr(args, "can_hub", None)
+    if not roles and hub is None:
+        return None
+    return CanOptions(roles=roles, hub_port=hub, connect=getattr(args, "can_connect", None),
+                      config_path=getattr(args, "can_config", None), channel=getattr(args, "can_channel", None),
+                      thrust=getattr(args, "can_thrust", None) or "mean")
