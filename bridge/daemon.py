@@ -20,7 +20,7 @@ import time
 from collections import deque
 from dataclasses import replace
 
-from controller.complementary import ComplementaryController
+from controller import make_controller
 from .clock import Clock
 from .config import ConfigError, controller_params
 from .daemon_config import DaemonConfig
@@ -61,7 +61,7 @@ class Daemon:
         self.lockstep = lockstep
         self.duration_s = duration_s
         self.period_s = 1.0 / cfg.controller.rate_hz
-        self.ctrl = ComplementaryController(cfg.controller)
+        self.ctrl = make_controller(cfg.controller)
         self.setpoint = Setpoint(cfg)
         d = cfg["depth"]
         self.validator = DepthValidator(d["min_m"], d["max_m"], d["max_rate_m_s"], d["timeout_s"])
@@ -305,8 +305,10 @@ class Daemon:
         grace = self.cfg.failsafe.startup_timeout_s
         age_fs = age if age is not None else (0.0 if t_s < grace else t_s)
         hb_now = self.hb_clock.now() if self.lockstep else t_s
+        # Every transport that has heard the vehicle must keep hearing it: with depth on
+        # MAVLink and commands on CAN, a dead CAN bus is a lost vehicle too.
         heard = [t.vehicle_heard_t for t in self.transports if t.vehicle_heard_t is not None]
-        hb_t = max(heard) if heard else None
+        hb_t = min(heard) if heard else None
         hb_age = hb_now - hb_t if hb_t is not None else (0.0 if hb_now < grace else hb_now)
         usable = sample is not None and age is not None and age <= self.cfg.failsafe.depth_timeout_s
         depth = sample.depth_m if usable else None

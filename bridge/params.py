@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from controller.design import ALLOCATIONS
 from .config import Key
 from .daemon_config import SCHEMA
 
@@ -34,7 +35,7 @@ PARAMS: tuple[ParamDef, ...] = (
     ParamDef("CTL_K_TANK", "controller", "k_tank_1_s"),
     ParamDef("CTL_AW_POLE", "controller", "aw_pole_1_s"),
     ParamDef("CTL_F_LIM", "controller", "force_limit_n"),            # 0: the actuators' authority
-    ParamDef("CTL_ALLOC", "controller", "allocation", enum=("complementary", "thrusters-only")),
+    ParamDef("CTL_ALLOC", "controller", "allocation", enum=ALLOCATIONS),
     ParamDef("CTL_RATE_HZ", "controller", "rate_hz", writable=False),
     ParamDef("ACT_ALPHA1", "actuators", "alpha1_kg_s"),
     ParamDef("ACT_ALPHA2", "actuators", "alpha2_n"),

@@ -46,11 +46,26 @@ def _unpack(f: DiscreteFilter) -> tuple[float, ...]:
 
 
 class ComplementaryController:
-    """Owns its state; stepped once per control period; can be reset and retuned."""
+    """Owns its state; stepped once per control period; can be reset and retuned.
+
+    This class is the paper's controller and nothing else: a parameter set
+    that selects an option beyond the paper (``ControllerParams.is_paper``
+    false) is refused rather than silently ignored; build those with
+    ``controller.make_controller``.
+    """
+
+    _paper_only = True
 
     def __init__(self, params: ControllerParams | None = None):
-        self._load(make_discrete(params or ControllerParams()))
+        params = params or ControllerParams()
+        self._refuse_options(params)
+        self._load(make_discrete(params))
         self.reset()
+
+    def _refuse_options(self, params: ControllerParams) -> None:
+        if self._paper_only and not params.is_paper:
+            raise ValueError("these parameters select options beyond the paper (law, allocation 'applied', "
+                             "quantisers, dwell, tank design, feedforward): use controller.make_controller()")
 
     # -- set-up (not on the hot path) -----------------------------------------
     def _load(self, dd: DiscreteDesign) -> None:
@@ -102,6 +117,7 @@ class ComplementaryController:
         The command continues from where it was; the new dynamics take over
         from there.  A refused parameter set changes nothing.
         """
+        self._refuse_options(params)
         dd = make_discrete(params)         # raises before anything changes
         if dd.fs_hz != self.discrete.fs_hz:
             raise ValueError("the control rate cannot be changed while running")

@@ -15,7 +15,12 @@ from typing import Sequence
 import numpy as np
 from scipy import signal
 
-ALLOCATIONS = ("complementary", "thrusters-only")
+ALLOCATIONS = ("complementary", "thrusters-only", "applied")
+LAWS = ("complementary", "ardusub")
+PWM_QUANTISERS = ("nearest", "sigma-delta")
+BALLAST_QUANTISERS = ("nearest", "sigma-delta")
+TANK_DESIGNS = ("leaky", "integrating")
+FEEDFORWARDS = ("none", "model", "adaptive")
 
 
 @dataclass(frozen=True)
@@ -61,8 +66,43 @@ class ControllerParams:
     ``force_limit_n`` is the saturation of the anti-windup PI (Fig. 5).
     ``None`` means: take it from the actuators' force authority, that is
     the thrusters' full force plus the steady force the ballast model can
-    hold (alpha1 * g / k), or the thrusters alone when they take all of
+    hold (alpha1 * g / k for the leaky tank, g * (tank_max - tank_min) for
+    the integrating one), or the thrusters alone when they take all of
     the force.
+
+    Everything after ``allocation`` is beyond the paper (controller/beyond.py,
+    controller/ardusub.py); the defaults are the paper's controller, exactly:
+
+    * ``law``: "complementary" (the paper's PI and split) or "ardusub"
+      (a thrusters-only cascade in the manner of ArduSub's ALT_HOLD).
+    * ``allocation = "applied"``: the ballast gets P1 u_c as in the paper,
+      the thrusters get u_c minus the force the *applied* ballast flow makes
+      through the model C1 (simulated with the tank limits below).
+    * ``pwm_quantiser = "sigma-delta"``: error feedback on the PWM command
+      (time-averaged thrust follows the demand below one PWM step);
+      ``pwm_sd_leak_s`` > 0 forgets the accumulated error with that time
+      constant (0: a pure first-order sigma-delta).
+    * ``ballast_quantiser = "sigma-delta"``: error feedback on the ballast
+      through C1 (the tank mass follows what P1 u_c would have put in it);
+      ``ballast_min_on_s`` / ``ballast_min_off_s``: dwell times of the valve
+      (any quantiser).
+    * ``tank_design``: C1 = g/(s + k) (the paper, eq. 15) or g/s (a tank that
+      holds its water); P1 is then designed so that C1 P1 + C2 P2 = 1.
+    * ``tank_min_kg``, ``tank_max_kg``, ``tank_initial_kg``: the tank as the
+      model knows it (the applied allocation cannot eject from an empty tank).
+    * ``feedforward = "model"``: the PI tracks the setpoint through a reference
+      filter 1/((T s + 1)(ff_filter_s s + 1)) with T = model_mass_kg /
+      model_damping_n_s_m (the vehicle's own coasting time constant), and the
+      model's force along that reference, M z_r'' + beta z_r', is added to the
+      PI's output (controller/beyond.py says why this is impulse-optimal);
+      ``"adaptive"``: the same with M and beta identified online
+      (controller/identify.py), starting from the model values.
+    * ``damping_n_s_m`` > 0: adds D (z_r' - w_hat) to the force command, w_hat
+      from the depth-only Kalman filter (controller/estimator.py): damping for
+      vehicles whose own beta leaves the PI loop with little phase margin.
+    * ``ardusub_*``: gains and limits of the ArduSub-style baseline (ArduSub
+      4.x defaults, see controller/ardusub.py); ``estimator_*``: the Kalman
+      filter that gives it velocity and acceleration from depth alone.
     """
 
     g_m_s2: float = 9.81
@@ -78,6 +118,38 @@ class ControllerParams:
     force_limit_n: float | None = None
     rate_hz: float = 10.0
     allocation: str = "complementary"
+    # --- beyond the paper (defaults: the paper's controller) ---------------------
+    law: str = "complementary"
+    pwm_quantiser: str = "nearest"
+    pwm_sd_leak_s: float = 0.0
+    ballast_quantiser: str = "nearest"
+    ballast_min_on_s: float = 0.0
+    ballast_min_off_s: float = 0.0
+    tank_design: str = "leaky"
+    tank_min_kg: float = 0.0
+    tank_max_kg: float = 0.35
+    tank_initial_kg: float = 0.0
+    feedforward: str = "none"
+    model_mass_kg: float = 66.0
+    model_damping_n_s_m: float = 15.8
+    ff_filter_s: float = 1.0
+    damping_n_s_m: float = 0.0            # extra damping: D (z_r' - w_hat) added to the force command
+    # ArduSub ALT_HOLD defaults (Sub 4.x, AC_PosControl); SI here, cm inside the law.
+    ardusub_pos_p: float = 3.0            # PSC_POSZ_P, 1/s
+    ardusub_accel_max_m_s2: float = 1.0   # PILOT_ACCEL_Z 100 cm/s^2
+    ardusub_speed_max_m_s: float = 5.0    # PILOT_SPEED_UP/DN 500 cm/s
+    ardusub_vel_p: float = 8.0            # PSC_VELZ_P, 1/s
+    ardusub_vel_i: float = 0.0            # PSC_VELZ_I
+    ardusub_vel_imax: float = 1000.0      # PSC_VELZ_IMAX, cm/s^2
+    ardusub_vel_filt_hz: float = 5.0      # PSC_VELZ_FLTE
+    ardusub_acc_p: float = 0.5            # PSC_ACCZ_P, throttle per 1000 cm/s^2
+    ardusub_acc_i: float = 0.1            # PSC_ACCZ_I
+    ardusub_acc_d: float = 0.0            # PSC_ACCZ_D
+    ardusub_acc_imax: float = 100.0       # PSC_ACCZ_IMAX (raised to hover*1000 = 500)
+    ardusub_acc_filt_hz: float = 20.0     # PSC_ACCZ_FLTE
+    ardusub_thr_filt_hz: float = 2.0      # POSCONTROL_THROTTLE_CUTOFF_FREQ_HZ
+    estimator_noise_m: float = 0.002      # depth sensor noise the Kalman filter assumes (Bar30)
+    estimator_jerk_m_s3: float = 0.5      # white-jerk intensity: sqrt of the PSD, m/s^3/sqrt(Hz)
 
     @property
     def thruster_force_max_n(self) -> float:
@@ -85,14 +157,24 @@ class ControllerParams:
 
     @property
     def ballast_force_max_n(self) -> float:
-        """Steady force the paper's leaky tank can hold at full flow."""
+        """Steady force the tank model can hold: at full flow (leaky, the paper) or full (integrating)."""
+        if self.tank_design == "integrating":
+            return self.g_m_s2 * (self.tank_max_kg - self.tank_min_kg)
         return self.alpha1_kg_s * self.g_m_s2 / self.k_tank_1_s
+
+    @property
+    def is_paper(self) -> bool:
+        """True when every option beyond the paper is at its default (the paper's controller)."""
+        return (self.law == "complementary" and self.allocation in ("complementary", "thrusters-only")
+                and self.pwm_quantiser == "nearest" and self.ballast_quantiser == "nearest"
+                and self.ballast_min_on_s == 0.0 and self.ballast_min_off_s == 0.0
+                and self.tank_design == "leaky" and self.feedforward == "none" and self.damping_n_s_m == 0.0)
 
     @property
     def effective_force_limit_n(self) -> float:
         if self.force_limit_n is not None:
             return float(self.force_limit_n)
-        if self.allocation == "thrusters-only":
+        if self.allocation == "thrusters-only" or self.law == "ardusub":
             return self.thruster_force_max_n
         return self.thruster_force_max_n + self.ballast_force_max_n
 
@@ -118,18 +200,52 @@ class ComplementaryError(ValueError):
     """The weights do not satisfy C1 P1 + C2 P2 = 1."""
 
 
+def check_options(p: ControllerParams) -> None:
+    """Refuse an unknown choice or an impossible value of the options beyond the paper."""
+    for name, allowed in (("allocation", ALLOCATIONS), ("law", LAWS), ("pwm_quantiser", PWM_QUANTISERS),
+                          ("ballast_quantiser", BALLAST_QUANTISERS), ("tank_design", TANK_DESIGNS),
+                          ("feedforward", FEEDFORWARDS)):
+        v = getattr(p, name)
+        if v not in allowed:
+            raise ValueError(f"{name} {v!r} is not one of {allowed}")
+    for name in ("pwm_sd_leak_s", "ballast_min_on_s", "ballast_min_off_s", "ff_filter_s", "damping_n_s_m"):
+        if not getattr(p, name) >= 0.0:
+            raise ValueError(f"{name} = {getattr(p, name)!r} must be >= 0")
+    if not p.tank_min_kg <= p.tank_initial_kg <= p.tank_max_kg or not p.tank_min_kg < p.tank_max_kg:
+        raise ValueError(f"tank limits: need tank_min_kg ({p.tank_min_kg}) <= tank_initial_kg "
+                         f"({p.tank_initial_kg}) <= tank_max_kg ({p.tank_max_kg}), min < max")
+
+
+def split_weights(tau_f_s: float, k_tank_1_s: float, g_m_s2: float, tank_design: str = "leaky"):
+    """C1, P1, P2 of the complementary split, for the leaky tank (the paper) or an integrating one.
+
+    P2 = (tau s/(1 + tau s))^2 (eq. 24) in both cases; P1 follows from
+    C1 P1 + C2 P2 = 1, i.e. C1 P1 = (2 tau s + 1)/(1 + tau s)^2, the same
+    low-pass whatever the tank:
+
+    * leaky, C1 = g/(s + k):  P1 = (2 tau s + 1)(s + k) / (g (1 + tau s)^2)   (eq. 25)
+    * integrating, C1 = g/s:  P1 = (2 tau s + 1) s / (g (1 + tau s)^2)
+
+    (the leaky formula with k = 0).  The integrating P1 has a zero at the
+    origin: a constant force command asks for no flow once the tank holds it,
+    where the leaky one keeps asking for k m to replace the leak.
+    """
+    tau, g = tau_f_s, g_m_s2
+    k = 0.0 if tank_design == "integrating" else k_tank_1_s
+    pf = -1.0 / tau                                             # double pole of the split
+    C1 = TF.from_zpk((), (-k,), g)
+    P2 = TF.from_zpk((0.0, 0.0), (pf, pf), 1.0)                 # eq. (24)
+    P1 = TF.from_zpk((-0.5 / tau, -k), (pf, pf), 2.0 / (g * tau))  # eq. (25), k = 0 if integrating
+    return C1, P1, P2
+
+
 def design(params: ControllerParams) -> Design:
     p = params
-    if p.allocation not in ALLOCATIONS:
-        raise ValueError(f"allocation {p.allocation!r} is not one of {ALLOCATIONS}")
+    check_options(p)
     tau, k, g = p.tau_f_s, p.k_tank_1_s, p.g_m_s2
-    C1 = TF.from_zpk((), (-k,), g)
+    C1, P1, P2 = split_weights(tau, k, g, p.tank_design)
     C2 = TF.from_zpk((), (), 1.0)
-    pf = -1.0 / tau                                             # double pole of the split
-    if p.allocation == "complementary":
-        P2 = TF.from_zpk((0.0, 0.0), (pf, pf), 1.0)             # eq. (24)
-        P1 = TF.from_zpk((-0.5 / tau, -k), (pf, pf), 2.0 / (g * tau))  # eq. (25)
-    else:
+    if p.allocation == "thrusters-only":                      # "applied" keeps the paper's P1 and P2
         P2 = TF.from_zpk((), (), 1.0)
         P1 = TF.from_zpk((), (), 0.0)
     K, tpi, a = p.k_pi, p.tau_pi_s, p.aw_pole_1_s

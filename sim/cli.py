@@ -1,4 +1,4 @@
-"""depth-sim: the paper's scenarios offline, and (later) the SITL vehicle."""
+"""depth-sim: the paper's scenarios offline, the SITL vehicle, and the virtual CAN bus."""
 from __future__ import annotations
 
 import argparse
@@ -69,6 +69,40 @@ def cmd_scenario(args) -> int:
     return 0
 
 
+def cmd_compare(args) -> int:
+    from . import compare as cmp
+
+    names = list(cmp.CONTROLLERS) if not args.controllers else [c.strip() for c in args.controllers.split(",")]
+    unknown = [n for n in names if n not in cmp.CONTROLLERS]
+    if unknown:
+        print(f"depth-sim: unknown controller(s) {', '.join(unknown)}; known: {', '.join(cmp.CONTROLLERS)}",
+              file=sys.stderr)
+        return 2
+    for needed in ("paper", "thrusters-only"):       # the goal is measured against these two
+        if needed not in names:
+            names.insert(0, needed)
+    cells = cmp.make_grid(full=args.full)
+    out = Path(args.out)
+    print(f"depth-sim compare: {len(cells)} cells x {len(names)} controllers on {args.workers} worker(s) -> {out}",
+          flush=True)
+    t0 = time.perf_counter()
+    last = [0.0]
+
+    def progress(i, n):
+        now = time.perf_counter()
+        if now - last[0] > 10.0 or i == n:
+            last[0] = now
+            print(f"  {i}/{n} runs, {now - t0:.0f} s", flush=True)
+
+    grid = cmp.run_grid(cells, names, workers=args.workers, progress=progress)
+    wall = time.perf_counter() - t0
+    doc = cmp.write_report(out, grid, names, cells, wall, args.full, plots=not args.no_plots)
+    print((out / "report.md").read_text().split("## profile")[0])
+    print(f"wrote {out / 'report.md'}, {out / 'cells.json'}, profile.md, trim.md"
+          + (", " + ", ".join(doc.get("figures", [])) if doc.get("figures") else ""))
+    return 0
+
+
 def _per_run(path: str, name: str, n: int) -> Path:
     p = Path(path)
     return p if n == 1 else p.with_name(f"{p.stem}-{name}{p.suffix}")
@@ -86,6 +120,16 @@ def build_parser() -> argparse.ArgumentParser:
     sc.add_argument("--plot", help="write PNG panels to this file")
     sc.add_argument("--out", help="directory for CSV, JSON, Markdown table and PNG of every run")
     sc.set_defaults(func=cmd_scenario)
+
+    co = sub.add_parser("compare", help="every controller over a grid of vehicles, tanks, offsets and sensors; "
+                                        "writes a report (JSON, Markdown, PNG)")
+    co.add_argument("--out", default="out/compare", help="output directory (default out/compare)")
+    co.add_argument("--full", action="store_true", help="the bigger grid (about 30 min on 2 cores)")
+    co.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
+    co.add_argument("--controllers", help="comma-separated subset of the controllers (paper and thrusters-only "
+                                          "are always run: the goal is measured against them)")
+    co.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    co.set_defaults(func=cmd_compare)
 
     ve = sub.add_parser("vehicle", help="the SITL vehicle: a simulated ArduSub autopilot and heave plant over MAVLink 2")
     ve.add_argument("--config", help="vehicle TOML file (default config/vehicle.toml); [sitl] configures the autopilot")
@@ -111,9 +155,34 @@ def build_parser() -> argparse.ArgumentParser:
     ve.add_argument("--scenario", type=_vehicle_arg("scenario_name"), metavar="NAME",
                     help="initial depth and net buoyancy of a paper scenario (paper-neutral, paper-trim, ...); "
                          "--initial-depth and --net-buoyancy still override")
+    ve.add_argument("--can", nargs="?", const="all", type=_vehicle_arg("parse_can_roles"), metavar="ROLES",
+                    help="also speak CAN (frames of the [can] mapping and its DBC): ROLES is all (the default), "
+                         "depth (send depth frames) or commands (honour ballast/thruster frames), comma-separated; "
+                         "the vehicle status goes out either way, and MAVLink stays on")
+    ve.add_argument("--can-hub", type=_vehicle_arg("tcp_port"), metavar="PORT",
+                    help="host the virtual CAN bus in this process: a socketcand-protocol relay on 127.0.0.1:PORT "
+                         "(the vehicle's --can side joins it)")
+    ve.add_argument("--can-connect", type=_vehicle_arg("parse_host_port"), metavar="HOST:PORT",
+                    help="join this socketcand server instead (e.g. a `depth-sim can-hub`)")
+    ve.add_argument("--can-config", metavar="FILE",
+                    help="TOML file whose [can] section names the bus, the DBC and the frames (the daemon's file "
+                         "will do; default: the [can] defaults, config/auv.dbc)")
+    ve.add_argument("--can-channel", metavar="CH", help="CAN channel (default: the [can] channel)")
+    ve.add_argument("--can-thrust", default="mean", metavar="mean|SIGNAL",
+                    help="the 1-DoF plant's thrust from the jets: their mean (default) or one jet's signal (e.g. Bow)")
     ve.add_argument("--verbose", "-v", action="store_true", help="log more (every thruster change, resends, ...)")
     ve.set_defaults(func=cmd_vehicle)
+
+    hub = sub.add_parser("can-hub", help="a virtual CAN bus on 127.0.0.1: the socketcand-protocol relay alone")
+    from .can_hub import add_arguments
+    add_arguments(hub)
+    hub.set_defaults(func=cmd_can_hub)
     return ap
+
+
+def cmd_can_hub(args) -> int:
+    from .can_hub import cmd_can_hub as run_hub
+    return run_hub(args)
 
 
 def cmd_vehicle(args) -> int:

@@ -72,9 +72,13 @@ def test_free_running_paper_neutral_matches_offline_figures(tmp_path, offline_ne
     Free-running, the daemon reads a 20 Hz sensor asynchronously (up to one
     sensor period, 50 ms, of extra delay) and its commands reach the plant up
     to one physics step (10 ms) late.  Against a closed loop whose crossover
-    is ~0.18 rad/s that is a phase change under 1 degree: the figures move
-    by a few per cent, not tens.  Bounds: RMS and max error within 15 %,
-    thruster impulse within 25 % (it counts PWM steps, which can shift by one).
+    is ~0.18 rad/s that is a phase change under 1 degree, so while the loop
+    works (the ramp, 100-200 s) the error follows the offline run closely:
+    ramp RMS within 10 %.  After the ramp the vehicle coasts to rest wherever
+    the thruster demand falls below half a PWM step (a 0.48 m dead zone), and
+    where exactly depends on those milliseconds: whole-run RMS within 20 %,
+    thruster impulse within 25 % (it counts PWM steps, which can shift by one),
+    and the final error inside the dead zone.
     """
     vp, cp = load_vehicle()
     trace, summary, (brc, vrc) = fly(tmp_path, "paper-neutral", speedup=20.0, quiet=True)
@@ -83,9 +87,16 @@ def test_free_running_paper_neutral_matches_offline_figures(tmp_path, offline_ne
     off = offline_neutral.figures
     assert len(trace["t_s"]) >= 0.95 * 3000
     assert live["ticks_without_depth"] <= 30          # a stale sample now and then on a loaded machine
-    assert live["rms_error_m"] == pytest.approx(off["rms_error_m"], rel=0.15)
+
+    def ramp_rms(tr, t0):
+        t = tr["t_s"] - t0
+        m = (t >= 100.0) & (t <= 200.0) & np.isfinite(tr["depth_m"])
+        return float(np.sqrt(np.mean((tr["setpoint_m"][m] - tr["depth_m"][m]) ** 2)))
+    assert ramp_rms(trace, trace["t_s"][0]) == pytest.approx(ramp_rms(offline_neutral.trace, 0.0), rel=0.10)
+    assert live["rms_error_m"] == pytest.approx(off["rms_error_m"], rel=0.20)
     assert live["max_abs_error_m"] == pytest.approx(off["max_abs_error_m"], rel=0.15)
     assert live["thruster_impulse_n_s"] == pytest.approx(off["thruster_impulse_n_s"], rel=0.25)
+    assert abs(live["final_error_m"]) < 0.48
     assert np.all(np.abs(trace["pwm_cmd"]) <= 100) and np.all(trace["pwm_cmd"] % 10 == 0)
 
 
@@ -156,10 +167,10 @@ def test_max_depth_failsafe_surfaces_and_recovers_with_hysteresis(procs, tmp_pat
                                "surface_pwm_pct": -50})
     b = procs.bridge(cfg, "--speedup", "10", "--duration", "40")
     assert wait_exit(b, 15) == 0, procs.log("bridge")
-    tr = sitl.read_trace(tmp_path / "bridge.csv")
+    tr = sitl.from_first_sample(sitl.read_trace(tmp_path / "bridge.csv"))
     on = tr["failsafe"] == 3
     first = _first(on, lambda a: a)
-    assert first is not None and first < 5                     # at 7 m from the start
+    assert first == 0                                          # at 7 m from the first sample on
     assert np.all(tr["pwm_cmd"][on] == -50) and np.all(tr["ballast_cmd"][on] == -1)
     leave = first + _first(on[first:], lambda a: ~a)
     # Cleared only once the vehicle was above 6 - 0.5 m for the recovery time.

@@ -1,0 +1,337 @@
+"""The complementary controller with the options beyond the paper.
+
+Same PI (Fig. 5, solved exactly), same split weights, same interface as
+controller.complementary.ComplementaryController; what changes, each
+selected by a ControllerParams field (defaults: the paper's controller):
+
+allocation = "applied"
+    The ballast gets u1 = P1 u_c, as in the paper.  The thrusters get
+        u2 = u_c - g m_hat
+    where m_hat is the model C1/g run on the flow *actually commanded*
+    (after quantisation, dwell times and the tank limits known to the
+    model: an empty tank cannot eject, a full one cannot take more).  In
+    the linear, unquantised case m_hat = C1 P1 u_c / g and u2 = P2 u_c:
+    the paper's controller.  When the ballast cannot deliver (empty tank,
+    rate saturation, a flow under half a level rounded to "stop") the
+    thrusters take what it did not deliver, so C1 u1_applied + u2 = u_c
+    holds for what was applied, not only for what was asked.
+
+pwm_quantiser = "sigma-delta", ballast_quantiser = "sigma-delta",
+ballast_min_on_s, ballast_min_off_s
+    Quantisers with memory (controller/quantise_memory.py).
+
+tank_design = "integrating"
+    C1 = g/s and P1 = (2 tau s + 1) s / (g (1 + tau s)^2)
+    (controller.design.split_weights); C1 P1 + C2 P2 = 1 is checked at
+    load time as for the paper's weights.
+
+tank_initial_kg
+    The water in the tank at start.  The controller starts at rest with
+    it: the PI's output is g m0 (the force that water makes) and every
+    filter is at its steady state for that input, so a vehicle trimmed
+    with m0 is held without a bump and nothing is pumped out for nothing.
+    0 (the default) is the paper's controller at rest.
+
+feedforward = "model"
+    The PI tracks z_r = z_d / ((T s + 1)(T2 s + 1)) with T = M/beta of the
+    model (model_mass_kg / model_damping_n_s_m) and T2 = ff_filter_s, and
+    the model's force along it, u_ff = M z_r'' + beta z_r', is added:
+        u_c = sat(PI(z_r - z) + u_ff + D (z_r' - w_hat)).
+    Why T = M/beta: a vehicle that stops pushing coasts to rest along
+    exp(-t beta/M); a reference that decelerates no faster than that never
+    asks for a braking thrust, so along a climb the thrust stays one-signed
+    and its impulse is the minimum, beta times the distance (the paper's
+    profile: 63.2 N s for 4 m at beta 15.8), at the price of a lag of
+    v (T + T2) on a ramp of speed v (0.19 m at 0.04 m/s).  A controller that
+    tracks the ramp exactly must brake at its end (M v = 2.6 N s more) or
+    overshoot and come back, since it cannot see the end coming.  The
+    Fig. 5 feedback B sees only the PI's share of the saturated output, so
+    the PI stays exact while unsaturated and still cannot wind up.  The
+    reference starts at the measured depth (it glides from where the
+    vehicle is).  ``error_m`` in the output stays z_d - z.
+
+feedforward = "adaptive"
+    The same, with M and beta identified online from what was applied
+    (controller/identify.py: recursive least squares on Newton's law
+    integrated over 2 s windows, from the model values as prior).  The
+    reference's time constant M/beta and the feedforward follow the
+    estimate, recomputed in closed form when a window closes; the
+    reference's lag M/beta is capped at the nominal model's.
+
+damping_n_s_m = D > 0
+    Adds D (z_r' - w_hat), w_hat from the depth-only Kalman filter of
+    controller/estimator.py: the loop's characteristic polynomial becomes
+    M s^3 + (beta + D) s^2 + K tau s + K, so a lightly damped vehicle
+    (beta = 5: phase margin 5-14 degrees with Table 1's PI) gets the margin
+    of a beta + D one.
+
+The step is plain floats and allocates only its result (~3-5 us).
+"""
+from __future__ import annotations
+
+import math
+
+from .complementary import ComplementaryController, ControlOutput, _unpack
+from .design import TF, ControllerParams, DiscreteDesign, discretise, make_discrete
+from .estimator import DepthKalman
+from .identify import HeaveIdentifier
+from .quantise import quantise_pwm
+from .quantise_memory import BallastQuantiser, SigmaDeltaPWM
+
+
+def _dc_states(coef: tuple[float, ...], x: float) -> list[float]:
+    """States of a cascade of first-order sections at rest with the constant input x."""
+    states = [0.0, 0.0]
+    for i in range(len(coef) // 3):
+        b0, b1, a1 = coef[3 * i: 3 * i + 3]
+        y = (b0 + b1) / (1.0 + a1) * x
+        states[i] = y - b0 * x
+        x = y
+    return states
+
+
+class AugmentedController(ComplementaryController):
+    """The paper's PI and split with the options of ControllerParams beyond the paper."""
+
+    _paper_only = False
+
+    def __init__(self, params: ControllerParams | None = None):
+        p = params or ControllerParams()
+        if p.law != "complementary":
+            raise ValueError(f"law {p.law!r}: use controller.make_controller()")
+        super().__init__(p)
+
+    # -- set-up ----------------------------------------------------------------
+    def _load(self, dd: DiscreteDesign) -> None:
+        super()._load(dd)
+        p = self.params
+        self._applied = p.allocation == "applied"
+        self._thr_only = p.allocation == "thrusters-only"
+        self._sd_pwm = p.pwm_quantiser == "sigma-delta"
+        k_model = 0.0 if p.tank_design == "integrating" else p.k_tank_1_s
+        old = getattr(self, "_ballast", None)
+        self._ballast = BallastQuantiser(p.alpha1_kg_s, p.rate_hz, p.ballast_quantiser, p.ballast_min_on_s,
+                                         p.ballast_min_off_s, k_model, p.tank_min_kg, p.tank_max_kg,
+                                         p.tank_initial_kg, p.g_m_s2)
+        old_pwm = getattr(self, "_pwm", None)
+        self._pwm = SigmaDeltaPWM(p.alpha2_n, p.pwm_step_pct, p.pwm_max_pct, p.pwm_sd_leak_s, p.rate_hz)
+        # C1 P1 = (2 tau s + 1)/(tau s + 1)^2 whatever the tank: the ballast's share of u_c, as force
+        lp = TF.from_zpk((-0.5 / p.tau_f_s,), (-1.0 / p.tau_f_s, -1.0 / p.tau_f_s), 2.0 / p.tau_f_s)
+        if self._thr_only:
+            lp = TF.from_zpk((), (), 0.0)
+        self._lp = _unpack(discretise(lp, p.rate_hz))
+        self._inv_g = 1.0 / p.g_m_s2
+        if old is not None:                      # retune: keep what the quantisers remember
+            b = self._ballast
+            b.m, b.md, b.cmd, b.age, b.force_n = (min(max(old.m, b.lo), b.hi), min(max(old.md, b.lo), b.hi),
+                                                  old.cmd, old.age, old.force_n)
+            self._pwm.e = max(-self._pwm.half_step_n, min(self._pwm.half_step_n, old_pwm.e))
+        self._damp = p.damping_n_s_m
+        est = getattr(self, "_est", None)
+        self._est = DepthKalman(p.rate_hz, p.estimator_noise_m, p.estimator_jerk_m_s3)
+        if est is not None:
+            self._est.z, self._est.w, self._est.a, self._est.started = est.z, est.w, est.a, est.started
+        self._rf = [1.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0]
+        self._ff = p.feedforward in ("model", "adaptive")
+        self._adapt = p.feedforward == "adaptive"
+        self._ff_m, self._ff_b = p.model_mass_kg, p.model_damping_n_s_m
+        if self._ff:
+            if not (p.ff_filter_s > 0.0 and p.model_mass_kg > 0.0 and p.model_damping_n_s_m > 0.0):
+                raise ValueError(f"feedforward = {p.feedforward!r} needs ff_filter_s, model_mass_kg and "
+                                 "model_damping_n_s_m > 0")
+            self._set_reference(p.model_mass_kg, p.model_damping_n_s_m)
+        idf = getattr(self, "_idf", None)
+        self._idf = HeaveIdentifier(p.rate_hz, p.model_mass_kg, p.model_damping_n_s_m)
+        if idf is not None and self._adapt:                 # retune: keep what was learnt
+            self._idf.theta, self._idf.P = idf.theta, idf.P
+            self._adapt_reference()
+
+    def _adapt_reference(self) -> None:
+        """Feedforward with the identified M and beta; the reference's lag never above the design's.
+
+        T1 = M/beta is the coasting time constant.  A lightly damped vehicle
+        coasts far (beta 5, M 100: T1 = 20 s, a 0.8 m lag on the paper's
+        ramp); capping T1 at the nominal model's M/beta keeps the tracking of
+        the design and pays for it with a braking thrust at the end of a climb.
+        """
+        idf = self._idf
+        m, b = idf.mass_kg, idf.damping_n_s_m
+        t_cap = self.params.model_mass_kg / self.params.model_damping_n_s_m
+        self._ff_m, self._ff_b = m, b
+        self._set_reference(m, b) if m / b <= t_cap else self._set_reference(t_cap * b, b)
+
+    def _set_reference(self, mass_kg: float, damping_n_s_m: float) -> None:
+        """Exact (zero-order hold) discretisation of 1/((T1 s + 1)(T2 s + 1)), T1 = M/beta, in floats.
+
+        States r1' = (z_d - r1)/T1, r2' = (r1 - r2)/T2: a lower-triangular
+        system whose matrix exponential is closed form (no allocation, so the
+        adaptive feedforward may call it from the step).
+        """
+        p = self.params
+        T = 1.0 / p.rate_hz
+        a, c = damping_n_s_m / mass_kg, 1.0 / p.ff_filter_s
+        ea, ec = math.exp(-a * T), math.exp(-c * T)
+        if abs(c - a) > 1e-9 * max(a, c):
+            a21 = c * (ea - ec) / (c - a)
+            b2 = 1.0 - (c * ea - a * ec) / (c - a)
+        else:
+            a21 = c * T * ea
+            b2 = 1.0 - ea - c * T * ea
+        rf = self._rf                    # in place: called from the step when the estimate moves
+        rf[0], rf[1], rf[2], rf[3], rf[4], rf[5], rf[6], rf[7] = ea, 0.0, a21, ec, 1.0 - ea, b2, a, c
+
+    def reset(self) -> None:
+        """At rest with the tank holding tank_initial_kg (all zeros for an empty tank)."""
+        super().reset()
+        self._est.reset()
+        p = self.params
+        uc0 = p.g_m_s2 * p.tank_initial_kg if not self._thr_only else 0.0
+        self._slp = [0.0, 0.0]
+        if uc0 != 0.0:
+            # Fig. 5 at rest: A e = 0, B's output = uc0, so v = uc0.
+            self._sb = (1.0 - self._b_b0) * uc0
+            self._s1 = _dc_states(self._p1, uc0)
+            self._s2 = _dc_states(self._p2, uc0)
+            self._slp = _dc_states(self._lp, uc0)
+            self._last_uc = uc0
+        self._ballast.reset()
+        self._pwm.reset()
+        self._r1 = self._r2 = 0.0
+        self._idf.reset()
+        if self._adapt:
+            self._adapt_reference()
+        self._ff_seeded = False
+        self._u_ff = 0.0
+
+    def set_tank_estimate(self, tank_kg: float) -> None:
+        """Re-seat the model's tank water on a measurement (not on the hot path)."""
+        b = self._ballast
+        b.m = min(max(float(tank_kg), b.lo), b.hi)
+
+    def state(self) -> dict:
+        st = super().state()
+        b = self._ballast
+        st.update({
+            "law": "complementary",
+            "tank_model_kg": b.m,
+            "tank_demand_kg": b.md,
+            "ballast_cmd": b.cmd,
+            "ballast_age_ticks": b.age,
+            "pwm_error_n": self._pwm.e,
+            "feedforward_n": self._u_ff,
+            "reference_m": self._r2,
+            "model_mass_kg": self._ff_m,
+            "model_damping_n_s_m": self._ff_b,
+            "model_offset_n": self._idf.offset_n,
+            "pwm_quantiser": self.params.pwm_quantiser,
+            "ballast_quantiser": self.params.ballast_quantiser,
+            "tank_design": self.params.tank_design,
+        })
+        return st
+
+    def retune(self, params: ControllerParams) -> None:
+        if params.law != self.params.law:
+            raise ValueError("the control law cannot be changed while running")
+        make_discrete(params)                # refuse before anything changes (also re-done below)
+        uc = self._last_uc
+        lp_next = self._next_outputs(self._lp, self._slp, uc)
+        super().retune(params)
+        if len(self._lp) == 3 * len(lp_next):
+            self._slp = self._reseat(self._lp, lp_next, uc)   # the ballast's target continues without a bump
+        else:
+            self._slp = _dc_states(self._lp, uc)
+
+    # -- the hot path -------------------------------------------------------------
+    def step(self, depth_setpoint_m: float, depth_m: float) -> ControlOutput:
+        e = depth_setpoint_m - depth_m
+        if e - e != 0.0:
+            return ControlOutput(e, 0.0, 0.0, 0.0, 0, 0, True)
+        uff = 0.0
+        if self._ff:
+            # reference z_r = z_d / ((T1 s + 1)(T2 s + 1)), exact (ZOH) states r1, r2 = z_r;
+            # started at the measured depth, so it glides from where the vehicle is.
+            zd = depth_setpoint_m
+            if not self._ff_seeded:
+                self._r1 = self._r2 = depth_m
+                self._ff_seeded = True
+            a11, a12, a21, a22, b1, b2, i1, i2 = self._rf
+            r1, r2 = self._r1, self._r2
+            d1 = (zd - r1) * i1
+            dr = (r1 - r2) * i2                      # z_r'
+            ddr = (d1 - dr) * i2                     # z_r''
+            uff = self._ff_m * ddr + self._ff_b * dr
+            e = r2 - depth_m                         # the PI tracks the reference
+            self._r1 = a11 * r1 + a12 * r2 + b1 * zd
+            self._r2 = a21 * r1 + a22 * r2 + b2 * zd
+        else:
+            dr = 0.0
+        if self._damp != 0.0 or self._adapt:
+            est = self._est
+            est.update(depth_m)
+            if self._damp != 0.0:
+                uff += self._damp * (dr - est.w)
+        self._u_ff = uff
+        sa, sb = self._sa, self._sb
+        a_out = self._a_b0 * e + sa
+        v = (a_out + sb) * self._inv_1mb0
+        lim = self._limit
+        total = v + uff
+        if total > lim:
+            uc, sat = lim, True
+        elif total < -lim:
+            uc, sat = -lim, True
+        else:
+            uc, sat = total, False
+        own = uc - uff                           # the PI's share of what was applied
+        b_out = self._b_b0 * own + sb
+        self._sa = self._a_b1 * e - self._a_a1 * a_out
+        self._sb = self._b_b1 * own - self._b_a1 * b_out
+
+        if self._thr_only:
+            u1 = 0.0
+            u2 = uc
+            bcmd = 0
+        else:
+            c = self._p1
+            s = self._s1
+            y = c[0] * uc + s[0]
+            s[0] = c[1] * uc - c[2] * y
+            if len(c) == 6:
+                x = y
+                y = c[3] * x + s[1]
+                s[1] = c[4] * x - c[5] * y
+            u1 = y
+            c = self._lp
+            s = self._slp
+            y = c[0] * uc + s[0]
+            s[0] = c[1] * uc - c[2] * y
+            if len(c) == 6:
+                x = y
+                y = c[3] * x + s[1]
+                s[1] = c[4] * x - c[5] * y
+            bq = self._ballast
+            bcmd = bq.step(u1, y * self._inv_g)
+            if self._applied:
+                u2 = uc - bq.force_n
+            else:
+                c = self._p2
+                s = self._s2
+                y = c[0] * uc + s[0]
+                s[0] = c[1] * uc - c[2] * y
+                if len(c) == 6:
+                    x = y
+                    y = c[3] * x + s[1]
+                    s[1] = c[4] * x - c[5] * y
+                u2 = y
+        if self._sd_pwm:
+            pwm = self._pwm.step(u2)
+        else:
+            pwm = quantise_pwm(u2, self._alpha2, self._pwm_step, self._pwm_max)
+        if self._adapt:
+            idf = self._idf
+            bq_force = 0.0 if self._thr_only else self._ballast.force_n
+            if idf.update(depth_m, self._est.w, self._alpha2 * pwm + bq_force):
+                self._adapt_reference()
+        self._last_e = e
+        self._last_uc = uc
+        return ControlOutput(depth_setpoint_m - depth_m, uc, u1, u2, bcmd, pwm, sat)

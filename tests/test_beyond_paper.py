@@ -1,0 +1,366 @@
+"""The options beyond the paper (controller/beyond.py, quantise_memory.py, identify.py) and the study.
+
+Each option's defining property, then a regression on the study's
+headline figures with bounds argued from the physics (not fitted to one
+run).  The paper's controller must stay the default and exact: that is
+the first group.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from bridge.config import ACTUATORS, CONTROLLER, ConfigError, check_design, validate
+from controller import make_controller
+from controller.beyond import AugmentedController
+from controller.complementary import ComplementaryController
+from controller.design import (ControllerParams, check_complementary, complementary_residual, design,
+                               make_discrete, split_weights)
+from controller.identify import HeaveIdentifier
+from controller.quantise_memory import BallastQuantiser, SigmaDeltaPWM
+from sim.compare import CONTROLLERS, Cell, controller_params, make_grid, run_grid, simulate
+from sim.plant import HeavePlant, PlantState, VehicleParams
+
+TABLE1 = ControllerParams()
+UNIT_N = 0.343 * 10                      # one PWM level
+G = 9.81
+
+
+def _errors(n, scale=1.0, seed=7):
+    rng = np.random.default_rng(seed)
+    return list(scale * (np.cumsum(0.05 * rng.standard_normal(n)) + 0.2 * rng.standard_normal(n)))
+
+
+# --- the paper stays the default and exact ----------------------------------------------
+
+def test_the_factory_gives_the_papers_controller_by_default():
+    assert type(make_controller()) is ComplementaryController
+    assert type(make_controller(TABLE1.with_(allocation="thrusters-only"))) is ComplementaryController
+    assert type(make_controller(TABLE1.with_(allocation="applied"))) is AugmentedController
+    assert TABLE1.is_paper and not TABLE1.with_(pwm_quantiser="sigma-delta").is_paper
+
+
+def test_the_papers_class_refuses_options_it_would_ignore():
+    with pytest.raises(ValueError, match="make_controller"):
+        ComplementaryController(TABLE1.with_(feedforward="model"))
+    c = ComplementaryController()
+    before = c.state()
+    with pytest.raises(ValueError):
+        c.retune(TABLE1.with_(law="ardusub"))
+    assert c.state() == before
+
+
+@pytest.mark.parametrize("allocation", ["complementary", "thrusters-only"])
+def test_the_augmented_class_with_no_option_is_the_paper_bit_for_bit(allocation):
+    """Same arithmetic in the same order: the options are additions, not a rewrite of the paper's path."""
+    p = TABLE1.with_(allocation=allocation)
+    a, b = ComplementaryController(p), AugmentedController(p)
+    for e in _errors(3000, 3.0):
+        assert a.step(e, 0.0) == b.step(e, 0.0)
+
+
+def test_config_defaults_are_the_paper_and_bad_options_are_refused_with_the_place():
+    cfg = validate({}, (CONTROLLER, ACTUATORS), "f.toml")
+    assert check_design(cfg, "f.toml") == TABLE1
+    bad = [("controller", "law", "pid", "not an allowed choice"),
+           ("controller", "allocation", "greedy", "not an allowed choice"),
+           ("controller", "ballast_min_on_s", -1.0, "below the minimum"),
+           ("controller", "pwm_quantiser", "dither", "not an allowed choice"),
+           ("controller", "tank_design", "bucket", "not an allowed choice"),
+           ("controller", "feedforward", "yes", "not an allowed choice")]
+    for sec, key, val, why in bad:
+        with pytest.raises(ConfigError) as exc:
+            validate({sec: {key: val}}, (CONTROLLER, ACTUATORS), "f.toml")
+        assert f"f.toml: [{sec}] {key} = {val!r}" in str(exc.value) and why in str(exc.value)
+    cfg = validate({"actuators": {"tank_initial_kg": 0.5}}, (CONTROLLER, ACTUATORS), "f.toml")
+    with pytest.raises(ConfigError, match=r"f.toml: \[actuators\] tank_initial_kg = 0.5 is outside"):
+        check_design(cfg, "f.toml")
+    cfg = validate({"controller": {"allocation": "applied", "feedforward": "adaptive", "tank_design": "integrating",
+                                   "pwm_quantiser": "sigma-delta", "ballast_quantiser": "sigma-delta",
+                                   "tau_f_s": 2.0, "ballast_min_on_s": 2.0}}, (CONTROLLER, ACTUATORS), "f.toml")
+    p = check_design(cfg, "f.toml")
+    assert (p.allocation, p.feedforward, p.tank_design, p.tau_f_s, p.ballast_min_on_s) == \
+        ("applied", "adaptive", "integrating", 2.0, 2.0)
+    assert type(make_controller(p)) is AugmentedController
+
+
+# --- (a) the applied allocation ------------------------------------------------------------
+
+def _fly(p, vp, setpoint, n, z0=5.0, m0=0.0):
+    c = make_controller(p)
+    plant = HeavePlant(vp, PlantState(depth_m=z0, tank_kg=m0))
+    rows = []
+    for i in range(n):
+        m_before = plant.state.tank_kg
+        out = c.step(setpoint(i * 0.1), plant.state.depth_m)
+        plant.advance(0.1, out.ballast_cmd, out.pwm_cmd)
+        rows.append((out, m_before, plant.state.tank_kg, c.state()))
+    return rows
+
+
+@pytest.mark.parametrize("tank", ["leaky", "integrating"])
+def test_applied_allocation_sums_to_the_demand_within_one_quantisation_step(tank):
+    """What was applied, ballast force through C1 plus thrust, is u_c to within one PWM level.
+
+    The tank model is the plant's (same k, same limits), so the ballast
+    force the controller subtracts, g times the mean water over the tick, is
+    the plant's to integration accuracy; the thrust is the quantised
+    remainder: nearest rounding leaves at most half a level, the
+    sigma-delta at most one (its error is clamped to half a level, added to
+    half a level of rounding).  Checked over a busy 20-minute run that
+    fills and empties the tank, with the thrusters unsaturated.
+    """
+    vp = VehicleParams(tank_model=tank, net_buoyancy_kg=0.004)
+    sp = lambda t: 5.0 + 2.0 * math.sin(2 * math.pi * t / 400.0)  # noqa: E731
+    for pq, bound in (("nearest", 0.5 * UNIT_N), ("sigma-delta", UNIT_N)):
+        p = TABLE1.with_(allocation="applied", pwm_quantiser=pq, ballast_quantiser="sigma-delta",
+                         tank_design=tank, tau_f_s=20.0)
+        rows = _fly(p, vp, sp, 12000, m0=0.0)
+        worst, used = 0.0, 0
+        for out, m0_, m1_, st in rows:
+            if abs(out.u2_n) >= 34.3 - UNIT_N:
+                continue
+            applied = G * 0.5 * (m0_ + m1_) + 0.343 * out.pwm_cmd
+            worst = max(worst, abs(applied - out.u_c_n))
+            used += 1
+        assert used > 10000
+        assert worst <= bound + 1e-3 and np.ptp([r[2] for r in rows]) > 0.002      # the tank really moved
+
+
+def test_the_thrusters_take_what_an_empty_tank_cannot_eject():
+    """Paper profile, empty tank, climbing: the paper's split loses the low frequencies, applied does not."""
+    rows = _fly(TABLE1.with_(allocation="applied", ballast_quantiser="sigma-delta"), VehicleParams(),
+                lambda t: 5.0 if t < 100 else max(1.0, 5.0 - 0.04 * (t - 100)), 3000)
+    climbing = [(o, st) for o, _, _, st in rows if o.u_c_n < 0.0]
+    assert climbing
+    for o, st in climbing:
+        assert st["tank_model_kg"] == 0.0 and o.ballast_cmd != -1            # never pumps an empty tank
+        assert o.u2_n == pytest.approx(o.u_c_n, abs=1e-12)                   # thrusters take all of it
+
+
+# --- (b) quantisers with memory -------------------------------------------------------------
+
+@pytest.mark.parametrize("demand_n", [0.01, 0.1, 0.63, 1.0, 1.7, 5.0, -2.3, 33.0])
+def test_sigma_delta_mean_tracks_a_constant_demand(demand_n):
+    """Without leak the sum of (demand - applied) is the change of the error, |e| <= half a level."""
+    sd = SigmaDeltaPWM(0.343, 10, 100, 0.0, 10.0)
+    n = 20000
+    applied = sum(0.343 * sd.step(demand_n) for _ in range(n))
+    assert abs(applied / n - demand_n) <= 0.5 * UNIT_N / n + 1e-12
+    # and the paper's quantiser rounds any demand under half a level to nothing
+    from controller.quantise import quantise_pwm
+    if abs(demand_n) < 0.5 * UNIT_N:
+        assert quantise_pwm(demand_n, 0.343) == 0
+
+
+def test_sigma_delta_with_leak_has_a_small_dead_zone_and_tracks_above_it():
+    """e <- lam (e + d - a): a demand under h (1 - lam)/lam never fires; above, mean error <= (1 - lam) h."""
+    leak_s, rate = 3.0, 10.0
+    lam = math.exp(-1.0 / (leak_s * rate))
+    h = 0.5 * UNIT_N
+    dead = h * (1 - lam) / lam                   # 0.058 N here, against the paper's 1.715 N
+    sd = SigmaDeltaPWM(0.343, 10, 100, leak_s, rate)
+    assert all(sd.step(0.95 * dead) == 0 for _ in range(5000))
+    n = 20000
+    for d in (1.5 * dead, 0.3, 1.0, 4.0):
+        sd.reset()
+        applied = sum(0.343 * sd.step(d) for _ in range(n))
+        assert abs(applied / n - d) <= (1 - lam) * h + 2 * h / n
+
+
+def test_ballast_dwell_times_hold():
+    """Random targets: every inject or eject lasts min_on (unless a tank limit stops it), every stop min_off."""
+    rng = np.random.default_rng(3)
+    for mode in ("nearest", "sigma-delta"):
+        b = BallastQuantiser(1e-4, 10.0, mode, min_on_s=2.0, min_off_s=3.0, k_model_1_s=8e-3,
+                             tank_min_kg=0.0, tank_max_kg=0.35)
+        targets = np.repeat(rng.uniform(0.0, 0.02, 400), 37)
+        flows = np.repeat(rng.uniform(-2e-4, 2e-4, 400), 37)
+        cmds, ms = [], []
+        for t, u in zip(targets, flows):
+            cmds.append(b.step(u, t))
+            ms.append(b.m)
+        runs = []
+        start = 0
+        for i in range(1, len(cmds) + 1):
+            if i == len(cmds) or cmds[i] != cmds[start]:
+                runs.append((cmds[start], start, i))
+                start = i
+        assert len(runs) > 50
+        for c, i0, i1 in runs[1:-1]:                       # interior runs
+            n = i1 - i0
+            if c == 0:
+                assert n >= 30
+            else:
+                at_limit = ms[i1 - 1] in (0.0, 0.35)
+                assert n >= 20 or at_limit
+
+
+def test_ballast_sigma_delta_holds_a_leaky_tank_on_average_with_a_symmetric_band():
+    """Holding 5 g against the leak needs a 40 % duty; the mass swings symmetrically about the target."""
+    for on in (0.0, 2.0, 5.0):
+        b = BallastQuantiser(1e-4, 10.0, "sigma-delta", on, on, 8e-3, 0.0, 0.35, 0.005)
+        cmds, ms = [], []
+        for _ in range(36000):
+            cmds.append(b.step(0.0, 0.005))
+            ms.append(b.m)
+        assert np.mean(ms) == pytest.approx(0.005, abs=0.05e-3)                 # within 1 % of 5 g
+        assert np.mean(np.asarray(cmds) == 1) == pytest.approx(8e-3 * 0.005 / 1e-4, abs=0.01)
+        assert np.ptp(ms[1000:]) <= 1e-4 * max(on, 0.1) + 1e-6                  # one minimum pulse
+
+
+def test_integrating_tank_holds_without_flow_once_trimmed():
+    b = BallastQuantiser(1e-4, 10.0, "sigma-delta", 0.0, 0.0, 0.0, 0.0, 0.35, 0.0)
+    cmds = [b.step(0.0, 0.0123) for _ in range(3000)]
+    # 12.3 g at 1e-5 kg per tick: 1230 ticks of inject, then nothing, ever
+    assert b.m == pytest.approx(0.0123, abs=0.5e-5) and all(c == 0 for c in cmds[1231:])
+    assert sum(cmds) == 1230
+
+
+# --- (c) the integrating-tank design -----------------------------------------------------------
+
+def test_integrating_tank_design_is_complementary():
+    d = design(TABLE1.with_(tank_design="integrating"))
+    assert check_complementary(d) < 1e-12
+    res, _ = complementary_residual(d, np.logspace(-6, 2, 2000))
+    assert res < 1e-12
+    # C1 = g/s, and P1 asks for no flow at DC (the tank holds what it has)
+    assert d.C1.zpk[1] == (0.0,) and 0.0 in d.P1.zpk[0]
+    dd = make_discrete(TABLE1.with_(tank_design="integrating"))
+    assert abs(dd.P1.freq(np.array([1e-9]), 10.0)[0]) < 1e-9
+    # the leaky design is the paper's eq. (25) exactly
+    C1, P1, P2 = split_weights(80.8725, 8e-3, 9.81, "leaky")
+    d0 = design(TABLE1)
+    assert (C1, P1, P2) == (d0.C1, d0.P1, d0.P2)
+
+
+def test_papers_leaky_design_loses_the_vehicle_on_an_integrating_tank_and_the_matched_one_does_not():
+    """P1 of eq. (25) has DC gain k/g: a steady force command is a steady flow, which a tank that holds its
+    water integrates to a limit.  100 g of trim, heavy by 50 g at the start: the paper's controller runs the
+    tank to a limit and the vehicle away; with tank_design = "integrating" it trims.
+    """
+    cell = Cell("trim", 66.0, 15.8, "integrating", 0.1, -0.05)
+    paper, _ = simulate("paper", cell)
+    matched, _ = simulate("applied+sd+tank", cell)
+    assert paper["late_max_abs_error_m"] > 1.5
+    assert matched["late_max_abs_error_m"] < 0.1 and abs(matched["tank_error_kg"]) < 0.002
+
+
+# --- (d) reference/feedforward and identification ----------------------------------------------
+
+def test_identifier_recovers_mass_and_damping_from_applied_force():
+    """Newton over 2 s windows: J = M dw + beta dz - b W.  Excited by a varying thrust, exact states."""
+    for m_true, b_true in ((50.0, 50.0), (100.0, 5.0)):
+        idf = HeaveIdentifier(10.0, 66.0, 15.8)
+        vp = VehicleParams(mass_added_kg=m_true - 31.0, damping_n_s_m=b_true, net_buoyancy_kg=0.002)
+        plant = HeavePlant(vp, PlantState(depth_m=5.0))
+        for i in range(6000):
+            u = 3.43 * (1 if math.sin(2 * math.pi * i * 0.1 / 60.0) > 0 else -1) * (i % 7 < 3)
+            idf.update(plant.state.depth_m, plant.state.heave_m_s, u)
+            plant.advance_inputs(0.1, 0.0, u)
+        assert idf.mass_kg == pytest.approx(m_true, rel=0.05)
+        assert idf.damping_n_s_m == pytest.approx(b_true, rel=0.05)
+        assert idf.offset_n == pytest.approx(-0.002 * 9.81, abs=0.003)    # 2 g light: b = -g nb
+
+
+def test_reference_feedforward_climbs_with_the_minimum_impulse():
+    """With T = M/beta the reference coasts like the vehicle: the climb's thrust stays one-signed.
+
+    Neutral default vehicle, empty tank, the paper's profile, model = plant:
+    signed impulse = beta dz + M dw (momentum), so with no braking the
+    total |impulse| is beta times the 4 m climb (63.2 N s) plus what the
+    quantised hold at 1 m spends; one PWM pulse pair (0.7 N s) is allowed.
+    """
+    f, tr = simulate("model-ff", Cell("profile", 66.0, 15.8, "leaky"), keep_trace=True)
+    assert f["thruster_impulse_n_s"] <= 15.8 * 4.0 + 2 * 0.343 + 0.1
+    climb = tr["pwm_cmd"][(tr["t_s"] >= 100) & (tr["t_s"] < 200)]
+    assert np.all(climb <= 0)                                     # no braking pulse during the climb
+    # and it lags the ramp by about v (T + T2) = 0.04 (4.18 + 0.5) = 0.19 m, no more
+    assert f["max_abs_error_m"] < 0.25
+
+
+# --- the study: regression on its headline figures --------------------------------------------
+
+@pytest.fixture(scope="module")
+def headline():
+    cells = [Cell("profile", 66.0, 15.8, "leaky"), Cell("profile", 66.0, 15.8, "integrating"),
+             Cell("trim", 66.0, 15.8, "leaky", 0.005, 0.005), Cell("trim", 66.0, 15.8, "integrating", 0.005, 0.005),
+             Cell("trim", 66.0, 15.8, "integrating", 0.1, 0.05)]
+    names = ["paper", "thrusters-only", "ardusub", "model-ff", "adaptive"]
+    return run_grid(cells, names, workers=2, keep_traces=lambda c: False)["results"]
+
+
+def _f(results, name, key_start):
+    return next(r["figures"] for r in results if r["controller"] == name and r["cell"]["key"].startswith(key_start))
+
+
+def test_headline_profile(headline):
+    """The paper's profile on the default vehicle (both tank models: the tank stays empty, same figures).
+
+    paper: the empty tank cannot eject and P2 has no DC gain, so it ends
+    0.37 m deep of 1 m; RMS over 300 s between 0.25 and 0.40 m.
+    thrusters-only: dead zone 0.48 m, RMS between 0.08 and 0.2 m; its impulse
+    is the climb's, beta * (4 m + its 0.15 m overshoot) = 65.5 N s, +- 3 N s.
+    model-ff / adaptive: the goal, RMS <= half the paper's and impulse <=
+    thrusters-only's; and the climb itself needs beta * 4 m = 63.2 N s.
+    ArduSub: a stiff cascade: RMS under 3 cm, but more impulse than
+    thrusters-only (it brakes at the end of the ramp).
+    """
+    for tank in ("leaky", "integrating"):
+        k = f"profile/{tank}/M66/b15.8"
+        paper, thr = _f(headline, "paper", k), _f(headline, "thrusters-only", k)
+        assert 0.25 < paper["rms_error_m"] < 0.40 and paper["final_error_m"] < -0.3
+        assert 0.08 < thr["rms_error_m"] < 0.2 and abs(thr["thruster_impulse_n_s"] - 65.5) < 3.0
+        for name in ("model-ff", "adaptive"):
+            f = _f(headline, name, k)
+            assert f["rms_error_m"] <= 0.5 * paper["rms_error_m"]
+            assert 15.8 * 4.0 - 1.0 <= f["thruster_impulse_n_s"] <= thr["thruster_impulse_n_s"]
+        asub = _f(headline, "ardusub", k)
+        assert asub["rms_error_m"] < 0.03 and asub["thruster_impulse_n_s"] > thr["thruster_impulse_n_s"]
+
+
+def test_headline_trim(headline):
+    """The long hold: the paper's controller limit-cycles; the recommended set trims and rests.
+
+    paper, leaky, 5 g: the flow that holds 5 g against the leak (4e-5 kg/s)
+    is under half of alpha1, so it rounds to stop: a limit cycle of tens of
+    cm (the README reports 0.43 m p2p), the tank's mean near 5 g.
+    model-ff / adaptive: settle within 2 cm, no steady thrust, the tank's
+    mean within 0.5 g (5 mN) of the trim; the integrating tank's valve at
+    rest >= 90 % (it holds its water), the leaky one's at most the 60 % the
+    leak allows at 5 g (1 - k m / alpha1) and at least half.
+    thrusters-only and ArduSub hold the offset with the thrusters: mean
+    |thrust| at least the 0.049 N of 5 g.
+    """
+    k_l, k_i = "trim/leaky/M66/b15.8/trim5g/off+5g", "trim/integrating/M66/b15.8/trim5g/off+5g"
+    paper = _f(headline, "paper", k_l)
+    assert paper["steady_depth_p2p_m"] > 0.1 and abs(paper["tank_error_kg"]) < 0.002
+    for name in ("model-ff", "adaptive"):
+        for key, rest in ((k_l, (0.5, 0.61)), (k_i, (0.9, 1.0)), ("trim/integrating/M66/b15.8/trim100g/off+50g",
+                                                                  (0.9, 1.0))):
+            f = _f(headline, name, key)
+            assert f["settle_time_s"] is not None and f["settle_time_s"] < 600
+            assert f["steady_mean_abs_thrust_n"] <= 0.005
+            assert abs(f["tank_error_kg"]) < 0.0005
+            assert rest[0] <= f["steady_valve_rest_fraction"] <= rest[1]
+    for name in ("thrusters-only", "ardusub"):
+        assert _f(headline, name, k_i)["steady_mean_abs_thrust_n"] >= 0.9 * 0.005 * G
+
+
+def test_goal_checks_and_grid_shape():
+    cells = make_grid()
+    assert {c.scenario for c in cells} == {"profile", "trim"}
+    assert {c.tank_model for c in cells} == {"leaky", "integrating"}
+    assert {c.mass_kg for c in cells} == {50.0, 66.0, 100.0} and {c.damping_n_s_m for c in cells} == {5.0, 15.8, 50.0}
+    assert any(c.offset_kg < 0 for c in cells) and any(c.offset_kg > 0 for c in cells)
+    assert any(c.noise_m > 0 and c.delay_s > 0 for c in cells)
+    assert all(0.0 <= c.initial_tank_kg <= 0.35 for c in cells)
+    # every named option set builds for both tanks, and the tank-matched ones match
+    for name in CONTROLLERS:
+        for tank in ("leaky", "integrating"):
+            p = controller_params(name, tank)
+            make_controller(p)
+            if CONTROLLERS[name][2]:
+                assert p.tank_design == tank
