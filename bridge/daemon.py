@@ -274,6 +274,11 @@ class Daemon:
                     next_hb_wall += 1.0
                 left = t_wait_end - time.monotonic()
                 if left <= 0:
+                    if self.validator.latest is None:
+                        # The run starts with the vehicle's first sample, however late
+                        # it comes: a tick before it would shift the whole trace.
+                        t_wait_end = time.monotonic() + wall_timeout
+                        continue
                     break
                 self.validator.duplicate = False
                 self.poll(min(left, 0.05))

@@ -83,9 +83,9 @@ def test_good_depth_and_status_reach_the_validator(rig):
         settle(tr, clock, k + 1)
     assert val.accepted == 5 and val.latest.depth_m == pytest.approx(3.04)
     assert tr.vehicle_heard_t is None
+    clock.t = 0.3                                 # before the send: the receive thread stamps arrival
     veh.send(enc.message(cfg.can_map.get("status"), {"TankWater": 0.1, "Ballast": 1, "Bow": 10, "Stern": 10,
                                                    "TimedOut": 0}))
-    clock.t = 0.3
     settle(tr, clock, 6)
     assert tr.vehicle_heard_t == 0.3
     assert tr.last_status["TankWater"] == pytest.approx(0.1)
