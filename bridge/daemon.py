@@ -137,6 +137,7 @@ class Daemon:
             log.warning("param %s = %g refused: %s", name, x, e)
             return False, f"{name} refused: {e}"[:50]
         log.info("param %s: %r -> %r", name, old, value)
+        self.event("param", f"param {name}: {old!r} -> {value!r}")
         return True, ""
 
     def _apply_params(self, section: str) -> None:
