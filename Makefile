@@ -7,6 +7,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 OUT    := out
+BUS    ?= mavlink
 
 .PHONY: demo test bench scenarios clean
 
@@ -17,7 +18,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(PY) -m sim.demo --out $(OUT)
+	$(PY) -m sim.demo --out $(OUT) --bus $(BUS)
 
 scenarios: $(STAMP)
 	$(VENV)/bin/depth-sim scenario --all --out $(OUT)

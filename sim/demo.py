@@ -18,7 +18,7 @@ from pathlib import Path
 from .metrics import figures
 from .plot import plot_runs
 from .scenarios import SCENARIOS, RunResult, run
-from .sitl import free_udp_port, from_first_sample, read_trace, start, stop, write_config
+from .sitl import free_tcp_port, free_udp_port, from_first_sample, read_trace, start, stop, write_config
 from .vehicle_config import load_vehicle
 
 FIGS = ("rms_error_m", "max_abs_error_m", "final_error_m", "thruster_impulse_n_s", "pwm_changes",
@@ -88,25 +88,35 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="out")
     ap.add_argument("--scenario", default="paper-neutral", choices=list(SCENARIOS))
     ap.add_argument("--speedup", type=float, default=10.0)
+    ap.add_argument("--bus", choices=("mavlink", "can"), default="mavlink",
+                    help="what carries depth and commands: MAVLink over UDP, or CAN through the vehicle's "
+                         "socketcand hub")
     args = ap.parse_args(argv)
     out = Path(args.out)
     vp, cp = load_vehicle()
-    print(f"demo: depth-sim vehicle + depth-bridge on 127.0.0.1, {args.scenario}, speedup {args.speedup:g}",
-          file=sys.stderr)
+    print(f"demo: depth-sim vehicle + depth-bridge on 127.0.0.1 over {args.bus}, {args.scenario}, "
+          f"speedup {args.speedup:g}", file=sys.stderr)
+    extra, vargs = None, None
+    if args.bus == "can":
+        port = free_tcp_port()
+        extra = {"mavlink": {"endpoint": ""}, "depth": {"source": "CAN"}, "outputs": {"actuators": "can"},
+                 "can": {"port": port}}
+        vargs = ["--can", "--can-hub", str(port)]
     try:
-        trace, summary, (brc, vrc) = fly(out, args.scenario, args.speedup)
+        trace, summary, (brc, vrc) = fly(out, args.scenario, args.speedup, extra_bridge=extra, vehicle_args=vargs)
     except KeyboardInterrupt:
         print("\ndemo: interrupted; both processes stopped", file=sys.stderr)
         return 130
     live = live_figures(trace, summary, 1.0 / cp.rate_hz, vp.alpha2_n)
     offline = run(SCENARIOS[args.scenario], vp, cp)
-    print(f"\n{args.scenario}: live over MAVLink/UDP (speedup {args.speedup:g}) vs offline")
+    bus = "MAVLink/UDP" if args.bus == "mavlink" else "CAN (socketcand hub)"
+    print(f"\n{args.scenario}: live over {bus} (speedup {args.speedup:g}) vs offline")
     print(f"{'figure':28s} {'live':>12s} {'offline':>12s}")
     for k in FIGS:
         print(f"{k:28s} {live[k]:12.4g} {offline.figures[k]:12.4g}")
     st = summary.get("counters", {})
     print(f"daemon exit {brc}, vehicle exit {vrc}; vehicle counters: {st}")
-    live_run = RunResult(f"{args.scenario} (live, MAVLink)", trace | {"tank_kg": _tank_from(out, args.scenario, trace)},
+    live_run = RunResult(f"{args.scenario} (live, {args.bus})", trace | {"tank_kg": _tank_from(out, args.scenario, trace)},
                          live, vp, cp)
     offline.scenario = f"{args.scenario} (offline)"
     plot_runs([live_run, offline], out / "demo.png")
