@@ -71,7 +71,7 @@ from __future__ import annotations
 
 import math
 
-from .complementary import ComplementaryController, ControlOutput, _unpack
+from .complementary import ComplementaryController, ControlOutput, _unpack, cascade
 from .design import TF, ControllerParams, DiscreteDesign, discretise, make_discrete
 from .estimator import DepthKalman
 from .identify import HeaveIdentifier
@@ -292,37 +292,14 @@ class AugmentedController(ComplementaryController):
             u2 = uc
             bcmd = 0
         else:
-            c = self._p1
-            s = self._s1
-            y = c[0] * uc + s[0]
-            s[0] = c[1] * uc - c[2] * y
-            if len(c) == 6:
-                x = y
-                y = c[3] * x + s[1]
-                s[1] = c[4] * x - c[5] * y
-            u1 = y
-            c = self._lp
-            s = self._slp
-            y = c[0] * uc + s[0]
-            s[0] = c[1] * uc - c[2] * y
-            if len(c) == 6:
-                x = y
-                y = c[3] * x + s[1]
-                s[1] = c[4] * x - c[5] * y
+            u1 = cascade(self._p1, self._s1, uc)
+            y = cascade(self._lp, self._slp, uc)
             bq = self._ballast
             bcmd = bq.step(u1, y * self._inv_g)
             if self._applied:
                 u2 = uc - bq.force_n
             else:
-                c = self._p2
-                s = self._s2
-                y = c[0] * uc + s[0]
-                s[0] = c[1] * uc - c[2] * y
-                if len(c) == 6:
-                    x = y
-                    y = c[3] * x + s[1]
-                    s[1] = c[4] * x - c[5] * y
-                u2 = y
+                u2 = cascade(self._p2, self._s2, uc)
         if self._sd_pwm:
             pwm = self._pwm.step(u2)
         else:

@@ -38,6 +38,18 @@ class ControlOutput(NamedTuple):
     saturated: bool        # the PI's output hit the force limit
 
 
+def cascade(c, s: list, x: float) -> float:
+    """Run one or two first-order sections (coefficients c = b0, b1, a1[, b0, b1, a1],
+    states s, updated in place) on input x; returns the output.  Plain floats."""
+    y = c[0] * x + s[0]
+    s[0] = c[1] * x - c[2] * y
+    if len(c) == 6:
+        x = y
+        y = c[3] * x + s[1]
+        s[1] = c[4] * x - c[5] * y
+    return y
+
+
 def _unpack(f: DiscreteFilter) -> tuple[float, ...]:
     flat: list[float] = []
     for s in f.sections:
@@ -184,24 +196,8 @@ class ComplementaryController:
         self._sb = self._b_b1 * uc - self._b_a1 * b_out
 
         # Split: cascades of first-order sections (at most two each).
-        c = self._p1
-        s = self._s1
-        y = c[0] * uc + s[0]
-        s[0] = c[1] * uc - c[2] * y
-        if len(c) == 6:
-            x = y
-            y = c[3] * x + s[1]
-            s[1] = c[4] * x - c[5] * y
-        u1 = y
-        c = self._p2
-        s = self._s2
-        y = c[0] * uc + s[0]
-        s[0] = c[1] * uc - c[2] * y
-        if len(c) == 6:
-            x = y
-            y = c[3] * x + s[1]
-            s[1] = c[4] * x - c[5] * y
-        u2 = y
+        u1 = cascade(self._p1, self._s1, uc)
+        u2 = cascade(self._p2, self._s2, uc)
         self._last_e = e
         self._last_uc = uc
         return ControlOutput(
