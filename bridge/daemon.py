@@ -11,6 +11,7 @@ tick count times the period.
 """
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import select
@@ -211,6 +212,10 @@ class Daemon:
                  c.controller.allocation, c.controller.rate_hz, c["depth"]["source"], self.setpoint.source,
                  c["ballast"]["method"], self.clock.speedup, ", lockstep" if self.lockstep else "")
         self.running = True
+        # Everything built so far (modules, design, sockets) is permanent: move it out of
+        # the collector's reach, so a full collection walks only what the run allocates.
+        gc.collect()
+        gc.freeze()
         self.clock.restart()
         self.hb_clock.restart()
         try:
