@@ -341,42 +341,15 @@ def load_recording(path: str) -> dict[str, dict[str, list]]:
 
 
 def cmd_plot(args) -> int:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from .plotting import plot_panels
     runs = load_recording(args.recording)
     if not runs:
         print(f"depth-watch: no telemetry in {args.recording}", file=sys.stderr)
         return EXIT_REFUSED
     n = len(runs)
-    fig, axes = plt.subplots(4, n, figsize=(5.2 * n, 9), sharex="col", squeeze=False)
-    for j, (name, tr) in enumerate(sorted(runs.items())):
-        t = tr["t_s"]
-        ax = axes[0][j]
-        ax.plot(t, tr["setpoint_m"], "k--", lw=1, label="setpoint")
-        ax.plot(t, tr["depth_m"], "C0", lw=1.5, label="depth")
-        ax.invert_yaxis()
-        ax.set_ylabel("depth [m]")
-        ax.set_title(name)
-        ax.legend(loc="best", fontsize=8)
-        ax = axes[1][j]
-        ax.plot(t, [x * 1000.0 for x in tr["u1_kg_s"]], "C2")
-        ax.set_ylabel("ballast flow demand u1 [g/s]")
-        ax = axes[2][j]
-        ax.step(t, tr["pwm_cmd"], "C3", where="post", lw=0.8)
-        ax.set_ylabel("thruster PWM [%]")
-        ax.set_ylim(-105, 105)
-        ax = axes[3][j]
-        ax.step(t, tr["ballast_cmd"], "C4", where="post", lw=0.8)
-        ax.set_yticks([-1, 0, 1], ["eject", "stop", "inject"])
-        ax.set_ylabel("ballast")
-        ax.set_xlabel("mission time [s]")
-        for a in axes[:, j]:
-            a.grid(True, alpha=0.3)
-    fig.suptitle(f"depth-watch recording {Path(args.recording).name}")
-    fig.tight_layout()
-    fig.savefig(args.out, dpi=90)
-    plt.close(fig)
+    # The daemon does not know the tank's water, so the second row is the flow demand u1.
+    plot_panels(sorted(runs.items()), args.out, f"depth-watch recording {Path(args.recording).name}",
+                ballast_panel=("u1_kg_s", 1000.0, "ballast flow demand u1 [g/s]"), time_label="mission time [s]")
     print(f"{args.out}: {n} vehicle(s), {sum(len(r['t_s']) for r in runs.values())} records")
     return 0
 

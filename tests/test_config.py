@@ -18,35 +18,13 @@ import pytest
 from bridge.config import ConfigError, Key, Section, validate
 from sim.vehicle_config import DEFAULT_VEHICLE_FILE, load_vehicle
 
+from sim.sitl import dump_toml  # noqa: E402
+
 REPO = Path(__file__).resolve().parent.parent
 SHIPPED = tomllib.loads(DEFAULT_VEHICLE_FILE.read_text())
 
 
-def _toml_value(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, float):
-        if math.isnan(v):
-            return "nan"
-        if math.isinf(v):
-            return "inf" if v > 0 else "-inf"
-        return repr(v)
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, list):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise TypeError(v)
-
-
-def _dump(doc: dict) -> str:
-    out = []
-    for sec, keys in doc.items():
-        out.append(f"[{sec}]")
-        out += [f"{k} = {_toml_value(v)}" for k, v in keys.items()]
-        out.append("")
-    return "\n".join(out)
+_dump = dump_toml          # the one TOML writer the project has (sim/sitl.py)
 
 
 def _write(tmp_path: Path, doc: dict, name: str = "vehicle.toml") -> Path:
