@@ -59,7 +59,7 @@ import numpy as np
 
 from bridge.clock import Clock
 from bridge.config import ConfigError
-from bridge.mavlink_link import (EndpointError, ballast_to_servo_us, connect, depth_to_pressure_hpa,
+from bridge.mavlink_link import (EndpointError, is_datagram, recv_datagram, ballast_to_servo_us, connect, depth_to_pressure_hpa,
                                  depth_to_relative_alt_mm, link_fd, mavlink, relays_to_ballast,
                                  servo_us_to_ballast, us_to_pwm_pct)
 from .plant import HeavePlant, PlantState, VehicleParams
@@ -664,18 +664,31 @@ class SimVehicle:
         """Read up to MAX_DRAIN messages; now is the simulated time (None: lockstep)."""
         if self.can is not None:
             self.can.drain(self.sim_t if now is None else now)
-        for _ in range(self.MAX_DRAIN):
+        datagrams = is_datagram(self.conn)
+        handled = 0
+        while handled < self.MAX_DRAIN:
             if self._stop:
                 return
             try:
-                msg = self.conn.recv_msg()
+                if datagrams:                # each datagram parsed on its own, as the daemon does
+                    got = recv_datagram(self.conn)
+                    if got is None:
+                        return
+                    msgs, dropped = got
+                    if dropped:
+                        self.counts["bad_packets"] += 1
+                else:
+                    msg = self.conn.recv_msg()
+                    if msg is None:
+                        return
+                    msgs = [msg]
             except Exception as e:           # pymavlink should not raise with robust parsing; never die on input
                 self.counts["bad_packets"] += 1
                 log.debug("receive error: %s", e)
                 return
-            if msg is None:
-                return
-            self._handle(msg, self.sim_t if now is None else now)
+            for msg in msgs:
+                handled += 1
+                self._handle(msg, self.sim_t if now is None else now)
 
     def _handle(self, msg, now: float) -> None:
         mtype = msg.get_type()
