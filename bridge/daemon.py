@@ -310,12 +310,15 @@ class Daemon:
         if lateness_s > self.max_lateness_s:
             self.max_lateness_s = lateness_s
         sample = self.validator.latest
-        age = None if sample is None else t_s - sample.t_s
+        # Ages are taken at the moment the tick runs (its deadline plus its lateness): a
+        # sample that arrived after the deadline but before the tick is young, not negative.
+        now_s = t_s + lateness_s
+        age = None if sample is None else now_s - sample.t_s
         # Before the first sample (or heartbeat) the vehicle is waiting, not failing:
         # commands are neutral, and only after startup_timeout_s is it a failsafe.
         grace = self.cfg.failsafe.startup_timeout_s
         age_fs = age if age is not None else (0.0 if t_s < grace else t_s)
-        hb_now = self.hb_clock.now() if self.lockstep else t_s
+        hb_now = self.hb_clock.now() if self.lockstep else now_s
         # Every transport that has heard the vehicle must keep hearing it: with depth on
         # MAVLink and commands on CAN, a dead CAN bus is a lost vehicle too.
         heard = [t.vehicle_heard_t for t in self.transports if t.vehicle_heard_t is not None]
