@@ -212,6 +212,7 @@ class Daemon:
                  c.controller.allocation, c.controller.rate_hz, c["depth"]["source"], self.setpoint.source,
                  c["ballast"]["method"], self.clock.speedup, ", lockstep" if self.lockstep else "")
         self.running = True
+        self._next_summary_s = self.cfg["log"]["summary_period_s"]
         # Everything built so far (modules, design, sockets) is permanent: move it out of
         # the collector's reach, so a full collection walks only what the run allocates.
         gc.collect()
@@ -235,7 +236,6 @@ class Daemon:
         clock, T = self.clock, self.period_s
         k = 0
         next_hb = 0.0
-        next_summary = self.cfg["log"]["summary_period_s"]
         while self.running:
             deadline = k * T
             wait = clock.wall_until(deadline)
@@ -258,11 +258,7 @@ class Daemon:
             if now >= next_hb:
                 self._heartbeat(self._mav_state())
                 next_hb += 1.0
-            if now >= next_summary:
-                self.summary()
-                next_summary += self.cfg["log"]["summary_period_s"]
-            if self.duration_s is not None and deadline >= self.duration_s:
-                self.stop_reason = "duration reached"
+            if self._after_tick(deadline):
                 break
 
     def _run_lockstep(self) -> None:
@@ -270,7 +266,6 @@ class Daemon:
         k = 0
         next_hb_wall = time.monotonic()
         wall_timeout = self.cfg["depth"]["timeout_s"] / self.clock.speedup
-        next_summary = self.cfg["log"]["summary_period_s"]
         while self.running:
             t_wait_end = time.monotonic() + wall_timeout
             self.validator.fresh = False
@@ -295,12 +290,18 @@ class Daemon:
             t = k * T
             self.tick(t, 0.0)
             k += 1
-            if t >= next_summary:
-                self.summary()
-                next_summary += self.cfg["log"]["summary_period_s"]
-            if self.duration_s is not None and t >= self.duration_s:
-                self.stop_reason = "duration reached"
+            if self._after_tick(t):
                 break
+
+    def _after_tick(self, t_s: float) -> bool:
+        """The summary line when due and the duration limit, for both loops; True: stop."""
+        if t_s >= self._next_summary_s:
+            self.summary()
+            self._next_summary_s += self.cfg["log"]["summary_period_s"]
+        if self.duration_s is not None and t_s >= self.duration_s:
+            self.stop_reason = "duration reached"
+            return True
+        return False
 
     def tick(self, t_s: float, lateness_s: float) -> None:
         self.ticks += 1

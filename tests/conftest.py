@@ -74,3 +74,12 @@ def recv_until(conn, pred, timeout_s):
         if m is not None and m.get_type() != "BAD_DATA" and pred(m):
             return m
     return None
+
+
+@pytest.fixture
+def hub():
+    """A socketcand relay on 127.0.0.1 and a free port, stopped after the test."""
+    from sim.can_hub import CanHub
+    h = CanHub("127.0.0.1", 0).start()
+    yield h
+    h.stop()

@@ -17,13 +17,6 @@ pytestmark = pytest.mark.integration
 
 
 @pytest.fixture
-def hub():
-    h = CanHub("127.0.0.1", 0).start()
-    yield h
-    h.stop()
-
-
-@pytest.fixture
 def buses():
     made = []
 

@@ -37,13 +37,6 @@ def make_cfg(tmp_path, port, name="can.toml", **over):
 
 
 @pytest.fixture
-def hub():
-    h = CanHub("127.0.0.1", 0).start()
-    yield h
-    h.stop()
-
-
-@pytest.fixture
 def rig(tmp_path, hub):
     """(transport, validator, clock, vehicle bus, encoder, cfg) with the transport started."""
     from bridge.can_transport import CanTransport
