@@ -19,6 +19,10 @@ class Clock:
     def now(self) -> float:
         return (time.monotonic() - self._t0) * self.speedup
 
+    def to_monotonic(self, t_s: float) -> float:
+        """time.monotonic() at mission time t_s (CLOCK_MONOTONIC is shared by every process)."""
+        return self._t0 + t_s / self.speedup
+
     def wall_until(self, t_s: float) -> float:
         """Wall seconds from now until mission time t_s (negative if past)."""
         return t_s / self.speedup - (time.monotonic() - self._t0)

@@ -48,7 +48,8 @@ def build_extra_transports(cfg, daemon) -> list:
 log = logging.getLogger("depth-bridge")
 
 TRACE_COLUMNS = ("t_s", "setpoint_m", "depth_m", "heave_m_s", "tank_kg", "u_c_n", "u1_kg_s", "u2_n",
-                 "ballast_cmd", "pwm_cmd", "saturated", "failsafe", "sample_age_s", "lateness_s")
+                 "ballast_cmd", "pwm_cmd", "saturated", "failsafe", "sample_age_s", "lateness_s",
+                 "samples_accepted", "sample_rx_mono_s", "tx_mono_s")
 FAILSAFE_CODES = {None: 0, "warn": 1, "neutral": 2, "surface": 3}
 
 
@@ -146,9 +147,9 @@ class Daemon:
             self.ctrl.retune(controller_params(self.cfg.raw))      # bumpless; raises if unsound
         elif section == "failsafe" or section == "depth":
             f, d = self.cfg["failsafe"], self.cfg["depth"]
-            self.failsafes.cfg = replace(self.failsafes.cfg, max_depth_m=f["max_depth_m"],
-                                         heartbeat_timeout_s=f["heartbeat_timeout_s"],
-                                         depth_timeout_s=d["timeout_s"])
+            self.failsafes.reconfigure(replace(self.failsafes.cfg, max_depth_m=f["max_depth_m"],
+                                               heartbeat_timeout_s=f["heartbeat_timeout_s"],
+                                               depth_timeout_s=d["timeout_s"]))
             self.validator.reseed_after_s = d["timeout_s"]
         elif section == "setpoint":
             sp = self.cfg["setpoint"]
@@ -322,12 +323,16 @@ class Daemon:
         hb_now = self.hb_clock.now() if self.lockstep else now_s
         # Every transport that has heard the vehicle must keep hearing it: with depth on
         # MAVLink and commands on CAN, a dead CAN bus is a lost vehicle too.
-        heard = [t.vehicle_heard_t for t in self.transports if t.vehicle_heard_t is not None]
-        hb_t = min(heard) if heard else None
+        hb_t = None
+        for t in self.transports:
+            h = t.vehicle_heard_t
+            if h is not None and (hb_t is None or h < hb_t):
+                hb_t = h
         hb_age = hb_now - hb_t if hb_t is not None else (0.0 if hb_now < grace else hb_now)
         usable = sample is not None and age is not None and age <= self.cfg.failsafe.depth_timeout_s
         depth = sample.depth_m if usable else None
-        for tr in self.failsafes.update(t_s, age_fs, depth, hb_age):
+        frozen_s = now_s - self.validator.changed_t if usable else None
+        for tr in self.failsafes.update(t_s, age_fs, depth, hb_age, frozen_s):
             self._report_failsafe(tr)
         action = self.failsafes.action()
         if self.mission_t0 is None and usable:
@@ -351,7 +356,8 @@ class Daemon:
         self._send(ballast, pwm, t_s)
         self.actuators.check(t_s)
         if self._trace:
-            self._write_trace(t_s, zd, depth, out, ballast, pwm, action, age, lateness_s)
+            rx = self.clock.to_monotonic(sample.t_s) if sample is not None else math.nan
+            self._write_trace(t_s, zd, depth, out, ballast, pwm, action, age, lateness_s, rx, time.monotonic())
         if self._tick_listeners:
             rec = TickRecord(t_s, zd, depth, out, ballast, pwm, action, age, lateness_s)
             for t in self._tick_listeners:
@@ -365,7 +371,7 @@ class Daemon:
         if self.node is not None:
             self.node.heartbeat(state)
 
-    def _write_trace(self, t, zd, depth, out, ballast, pwm, action, age, late) -> None:
+    def _write_trace(self, t, zd, depth, out, ballast, pwm, action, age, late, rx_mono, tx_mono) -> None:
         nan = math.nan
         if out is None:
             uc = u1 = u2 = nan
@@ -374,7 +380,8 @@ class Daemon:
             uc, u1, u2, sat = out.u_c_n, out.u1_kg_s, out.u2_n, int(out.saturated)
         self._trace.write(f"{t!r},{zd!r},{nan if depth is None else depth!r},nan,nan,{uc!r},{u1!r},{u2!r},"
                           f"{ballast},{pwm},{sat},{FAILSAFE_CODES[action]},"
-                          f"{nan if age is None else age!r},{late!r}\n")
+                          f"{nan if age is None else age!r},{late!r},{self.validator.accepted},{rx_mono!r},"
+                          f"{tx_mono!r}\n")
 
     def _report_failsafe(self, tr) -> None:
         if tr.entered:

@@ -137,6 +137,10 @@ FAILSAFE = Section("failsafe", (
     Key("startup_timeout_s", float, 10.0, 0.0, 600.0,
         doc="at start, wait this long for the first depth sample and heartbeat before a failsafe"),
     Key("surface_pwm_pct", int, 0, -100, 0, doc="thrust during 'surface' (0: neutral; negative is up)"),
+    Key("depth_frozen_s", float, 0.0, 0.0, 600.0,
+        doc="a depth reading unchanged, bit for bit, this long is a stuck sensor (0: off; for a sensor "
+            "whose noise is above its resolution, so a good reading always moves)"),
+    Key("depth_frozen_action", str, "surface", choices=ACTIONS),
 ))
 
 LOG = Section("log", (
@@ -192,7 +196,8 @@ class DaemonConfig:
             max_depth_m=f["max_depth_m"], max_depth_hysteresis_m=f["max_depth_hysteresis_m"],
             max_depth_action=f["max_depth_action"], heartbeat_timeout_s=f["heartbeat_timeout_s"],
             heartbeat_action=f["heartbeat_action"], recovery_s=f["recovery_s"],
-            startup_timeout_s=f["startup_timeout_s"])
+            startup_timeout_s=f["startup_timeout_s"], frozen_timeout_s=f["depth_frozen_s"],
+            frozen_action=f["depth_frozen_action"])
 
     def __getitem__(self, section: str) -> dict[str, Any]:
         return self.raw[section]

@@ -12,7 +12,7 @@ class DepthSample:
     source_time_ms: int = -1    # the sender's own stamp (time_boot_ms), -1 if none
 
 
-REJECT_REASONS = ("not_finite", "out_of_range", "rate_of_change", "wrong_source", "stale_stamp")
+REJECT_REASONS = ("not_finite", "out_of_range", "rate_of_change", "wrong_source", "stale_stamp", "duplicate")
 
 
 class DepthValidator:
@@ -21,6 +21,10 @@ class DepthValidator:
     The rate check compares with the last accepted sample; once that one
     is older than ``reseed_after_s`` (the stale timeout), the next sample in
     range re-seeds the check, so a real jump is not rejected forever.
+    Within that window a sample whose sender's stamp is older than the last
+    accepted one is ``stale_stamp`` (reordered or late), and one with the same
+    stamp is a ``duplicate``: neither may make the reading look fresher.
+    ``changed_t`` is when the reading last changed (the stuck-sensor check).
     """
 
     def __init__(self, min_m: float, max_m: float, max_rate_m_s: float, reseed_after_s: float):
@@ -30,6 +34,7 @@ class DepthValidator:
         self.latest: DepthSample | None = None
         self.accepted = 0
         self.rejected = {r: 0 for r in REJECT_REASONS}
+        self.changed_t = -1.0     # arrival of the last accepted sample whose reading differed from the one before
         self.fresh = False        # set on every accepted sample; the lockstep loop clears it
         self.duplicate = False    # set by a source that saw a sample it already had
 
@@ -46,8 +51,9 @@ class DepthValidator:
             last = self.latest
             reason = None
             if last is not None and t_s - last.t_s < self.reseed_after_s:
-                if source_time_ms >= 0 and last.source_time_ms >= 0 and source_time_ms < last.source_time_ms:
-                    reason = "stale_stamp"
+                if source_time_ms >= 0 and last.source_time_ms >= 0 and source_time_ms <= last.source_time_ms:
+                    # older than what we have (reordered or late), or the same message again
+                    reason = "stale_stamp" if source_time_ms < last.source_time_ms else "duplicate"
                 else:
                     dt = max(t_s - last.t_s, 1e-3)
                     if source_time_ms >= 0 and last.source_time_ms >= 0 and source_time_ms > last.source_time_ms:
@@ -55,6 +61,8 @@ class DepthValidator:
                     if abs(depth_m - last.depth_m) > self.max_rate * dt + 0.05:
                         reason = "rate_of_change"
             if reason is None:
+                if last is None or depth_m != last.depth_m:
+                    self.changed_t = t_s
                 self.latest = DepthSample(t_s, float(depth_m), source_time_ms)
                 self.accepted += 1
                 self.fresh = True

@@ -1,17 +1,23 @@
 """Failsafes as a small pure state machine: causes, actions, hysteresis.
 
 Each tick the daemon reports what it sees (sample age, depth, autopilot
-heartbeat age).  A cause becomes active at once when its limit is crossed;
-it clears only after its condition has been clear for ``recovery_s``
-(and, for the maximum depth, once the vehicle is ``hysteresis_m`` above
-the limit).  The action in force is the most severe of the active ones.
+heartbeat age, how long the depth reading has not changed).  A cause
+becomes active at once when its limit is crossed; it clears only after its
+condition has been clear for ``recovery_s`` (and, for the maximum depth,
+once the vehicle is ``hysteresis_m`` above the limit).  The action in force
+is the most severe of the active ones.
+
+``update`` runs every tick, so it allocates nothing unless a cause changes
+state (measured in ``make bench``, section tick).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 ACTIONS = ("warn", "neutral", "surface")        # in order of severity
-CAUSES = ("depth_stale", "depth_over_max", "heartbeat_lost")
+CAUSES = ("depth_stale", "depth_over_max", "heartbeat_lost", "depth_frozen")
+_RANK = {a: i for i, a in enumerate(ACTIONS)}
+_NONE: tuple = ()
 
 
 @dataclass(frozen=True)
@@ -25,6 +31,8 @@ class FailsafeConfig:
     heartbeat_action: str = "neutral"
     recovery_s: float = 2.0
     startup_timeout_s: float = 10.0
+    frozen_timeout_s: float = 0.0                 # 0: the stuck-sensor check is off
+    frozen_action: str = "surface"
 
 
 @dataclass(frozen=True)
@@ -40,62 +48,84 @@ class Failsafes:
         self.active: dict[str, bool] = {c: False for c in CAUSES}
         self._clear_since: dict[str, float | None] = {c: None for c in CAUSES}
         self.entries = {c: 0 for c in CAUSES}
+        self._worst: str | None = None
+        self.reconfigure(cfg)
 
     def _action_of(self, cause: str) -> str:
-        c = self.cfg
-        return {"depth_stale": c.depth_action, "depth_over_max": c.max_depth_action,
-                "heartbeat_lost": c.heartbeat_action}[cause]
+        return self._actions[cause]
+
+    def reconfigure(self, cfg: FailsafeConfig) -> None:
+        """New limits and actions (a parameter write); the state carries over."""
+        self.cfg = cfg
+        self._actions = {"depth_stale": cfg.depth_action, "depth_over_max": cfg.max_depth_action,
+                         "heartbeat_lost": cfg.heartbeat_action, "depth_frozen": cfg.frozen_action}
+        self._recompute()
 
     def action(self) -> str | None:
         """The most severe action among active causes, or None (normal control)."""
+        return self._worst
+
+    def _recompute(self) -> None:
         worst = None
         for cause, on in self.active.items():
             if on:
-                a = self._action_of(cause)
-                if worst is None or ACTIONS.index(a) > ACTIONS.index(worst):
+                a = self._actions[cause]
+                if worst is None or _RANK[a] > _RANK[worst]:
                     worst = a
-        return worst
+        self._worst = worst
 
     def update(self, now_s: float, sample_age_s: float | None, depth_m: float | None,
-               heartbeat_age_s: float | None) -> list[Transition]:
+               heartbeat_age_s: float | None, frozen_s: float | None = None):
+        """Advance the state machine one tick; returns the transitions (usually none)."""
         c = self.cfg
-        out: list[Transition] = []
         stale = sample_age_s is None or sample_age_s > c.depth_timeout_s
-        over = depth_m is not None and depth_m > c.max_depth_m
-        under = depth_m is not None and depth_m < c.max_depth_m - c.max_depth_hysteresis_m
         hb_lost = heartbeat_age_s is None or heartbeat_age_s > c.heartbeat_timeout_s
-        tests = {
-            # (trigger now, clear condition)
-            "depth_stale": (stale, not stale),
-            "depth_over_max": (over and not stale, under),
-            "heartbeat_lost": (hb_lost, not hb_lost),
-        }
-        for cause, (trigger, clear) in tests.items():
-            if not self.active[cause]:
-                if trigger:
-                    self.active[cause] = True
-                    self._clear_since[cause] = None
-                    self.entries[cause] += 1
-                    out.append(Transition(cause, True, self._detail(cause, sample_age_s, depth_m, heartbeat_age_s)))
-            else:
-                if clear:
-                    since = self._clear_since[cause]
-                    if since is None:
-                        since = self._clear_since[cause] = now_s
-                    if now_s - since >= c.recovery_s:
-                        self.active[cause] = False
-                        self._clear_since[cause] = None
-                        out.append(Transition(cause, False, self._detail(cause, sample_age_s, depth_m, heartbeat_age_s)))
-                else:
-                    self._clear_since[cause] = None
+        out = _NONE
+        out = self._step("depth_stale", stale, not stale, now_s, out, sample_age_s, depth_m, heartbeat_age_s, frozen_s)
+        if depth_m is not None or self.active["depth_over_max"]:
+            over = depth_m is not None and depth_m > c.max_depth_m and not stale
+            under = depth_m is not None and depth_m < c.max_depth_m - c.max_depth_hysteresis_m
+            out = self._step("depth_over_max", over, under, now_s, out, sample_age_s, depth_m, heartbeat_age_s,
+                             frozen_s)
+        out = self._step("heartbeat_lost", hb_lost, not hb_lost, now_s, out, sample_age_s, depth_m,
+                         heartbeat_age_s, frozen_s)
+        if c.frozen_timeout_s > 0:
+            frozen = frozen_s is not None and frozen_s > c.frozen_timeout_s and not stale
+            moving = frozen_s is not None and frozen_s <= c.frozen_timeout_s and not stale
+            out = self._step("depth_frozen", frozen, moving, now_s, out, sample_age_s, depth_m, heartbeat_age_s,
+                             frozen_s)
+        if out:
+            self._recompute()
         return out
 
-    def _detail(self, cause, age, depth, hb_age) -> str:
+    def _step(self, cause, trigger, clear, now_s, out, *seen):
+        if not self.active[cause]:
+            if trigger:
+                self.active[cause] = True
+                self._clear_since[cause] = None
+                self.entries[cause] += 1
+                return out + (Transition(cause, True, self._detail(cause, *seen)),)
+        elif clear:
+            since = self._clear_since[cause]
+            if since is None:
+                since = self._clear_since[cause] = now_s
+            if now_s - since >= self.cfg.recovery_s:
+                self.active[cause] = False
+                self._clear_since[cause] = None
+                return out + (Transition(cause, False, self._detail(cause, *seen)),)
+        elif self._clear_since[cause] is not None:
+            self._clear_since[cause] = None
+        return out
+
+    def _detail(self, cause, age, depth, hb_age, frozen_s) -> str:
         c = self.cfg
         if cause == "depth_stale":
             a = "none" if age is None else f"{age:.2f} s"
             return f"depth sample age {a} (limit {c.depth_timeout_s:g} s)"
         if cause == "depth_over_max":
             return f"depth {depth:.2f} m (limit {c.max_depth_m:g} m)" if depth is not None else "depth unknown"
+        if cause == "depth_frozen":
+            f = "unknown" if frozen_s is None else f"{frozen_s:.2f} s"
+            return f"depth reading unchanged for {f} (limit {c.frozen_timeout_s:g} s)"
         a = "none" if hb_age is None else f"{hb_age:.1f} s"
         return f"autopilot heartbeat age {a} (limit {c.heartbeat_timeout_s:g} s)"

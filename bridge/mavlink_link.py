@@ -220,26 +220,61 @@ def is_datagram(conn) -> bool:
     return isinstance(conn, mavutil.mavudp)
 
 
-def recv_datagram(conn) -> tuple[list, int] | None:
+def frame_msgid(data: bytes) -> int | None:
+    """The message ID if the datagram is exactly one whole MAVLink frame, else None.
+
+    Reads the header only (MAVLink 2: magic 0xFD, payload length, incompat
+    flags with the signed bit, 24-bit ID at bytes 7..9; MAVLink 1: magic
+    0xFE, 8-bit ID at byte 5); nothing is checked beyond the length.
+    """
+    n = len(data)
+    if n >= 12 and data[0] == 0xFD:
+        if n == 12 + data[1] + (13 if data[2] & 0x01 else 0):
+            return data[7] | data[8] << 8 | data[9] << 16
+    elif n >= 8 and data[0] == 0xFE and n == 8 + data[1]:
+        return data[5]
+    return None
+
+
+def recv_datagram(conn, wanted: frozenset[int] | None = None, post: bool = True) -> tuple[list, int, bytes] | None:
     """The messages of the next UDP datagram, each datagram parsed on its own.
 
     pymavlink's parser keeps a partial frame across reads, which suits a
     serial stream but lets one truncated datagram swallow the valid frames
     of the next.  Here the bytes a datagram leaves unfinished are dropped.
-    Returns (messages, bytes dropped), or None when nothing is waiting.
+
+    With ``wanted`` (message IDs), a datagram that is one whole frame of any
+    other ID is not decoded at all (an autopilot streams many messages a
+    companion computer does not use; decoding, CRC and signature checks cost
+    tens of microseconds each in Python).  ``post=False`` skips mavutil's
+    per-message bookkeeping (its ``messages`` table), which a caller that
+    dispatches messages itself does not read.
+
+    Returns (messages, bytes dropped, skipped datagram or b""), or None when
+    nothing is waiting.
     """
     data = conn.recv()
     if not data:
         return None
+    if wanted is not None:
+        mid = frame_msgid(data)
+        if mid is not None and mid not in wanted:
+            return [], 0, bytes(data)
     mav = conn.mav
     msgs = mav.parse_buffer(data) or []
     dropped = len(mav.buf) - mav.buf_index
     if dropped:
         mav.buf = bytearray()
         mav.buf_index = 0
-    for m in msgs:
-        conn.post_message(m)
-    return msgs, dropped
+    if post:
+        for m in msgs:
+            conn.post_message(m)
+    return msgs, dropped, b""
+
+
+def msg_ids(names) -> frozenset[int]:
+    """MAVLink message IDs of message names in this dialect."""
+    return frozenset(getattr(mavlink, f"MAVLINK_MSG_ID_{n}") for n in names)
 
 
 def link_fd(conn) -> int | None:

@@ -18,12 +18,16 @@ from collections import deque
 from .config import ConfigError
 from .depth import DepthValidator
 from .transports import ActuatorSink, Transport
-from .mavlink_link import (RC_IGNORE, SigningKeyError, is_datagram, recv_datagram, ballast_to_relays, load_signing_key, setup_signing, ballast_to_servo_us, connect, link_fd, mavlink,
+from .mavlink_link import (RC_IGNORE, msg_ids, SigningKeyError, is_datagram, recv_datagram, ballast_to_relays, load_signing_key, setup_signing, ballast_to_servo_us, connect, link_fd, mavlink,
                            override_channels, pressure_to_depth_m, pwm_pct_to_us, relative_alt_to_depth_m,
                            vfr_alt_to_depth_m)
 
 log = logging.getLogger("depth-bridge")
 
+# The messages _dispatch acts on (besides the configured depth source); any other
+# message ID is counted as rx_unused without being decoded.
+HANDLED = ("HEARTBEAT", "COMMAND_ACK", "PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET", "COMMAND_LONG",
+           "COMMAND_INT", "SET_POSITION_TARGET_LOCAL_NED")
 DRAIN_MAX = 256          # messages handled per poll pass, so a flood cannot hold a tick
 _ALL = 0
 
@@ -66,6 +70,7 @@ class MavlinkNode(Transport, ActuatorSink):
                 setup_signing(c, key, lambda name: unsigned_ok, self._refused_unsigned)
             del key
         self._counters = Counters()
+        self._wanted = msg_ids({self.depth_source, *HANDLED})
         self._logged_kinds: set[str] = set()
         self.ap_heartbeat_t: float | None = None
         self.last_stamp_ms = -1
@@ -119,12 +124,18 @@ class MavlinkNode(Transport, ActuatorSink):
         while handled < DRAIN_MAX:
             try:
                 if datagrams:
-                    got = recv_datagram(conn)
+                    got = recv_datagram(conn, self._wanted, post=False)
                     if got is None:
                         break
-                    msgs, dropped = got
+                    msgs, dropped, skipped = got
                     if dropped:
                         self._bad("truncated", f"{dropped} bytes of an unfinished frame")
+                    if skipped:
+                        handled += 1
+                        self._counters.inc("rx_unused")
+                        if self._frame_sink is not None:
+                            self._frame_sink(skipped)
+                        continue
                 else:
                     msg = conn.recv_msg()
                     if msg is None:

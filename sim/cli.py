@@ -146,6 +146,12 @@ def build_parser() -> argparse.ArgumentParser:
     ve.add_argument("--json", metavar="FILE", help="write a summary (final state, commands, counters) at exit")
     ve.add_argument("--trace", metavar="FILE", help="write the true state as CSV, one row per physics step "
                                                     "(per command tick in lockstep)")
+    ve.add_argument("--signing-key-file", metavar="FILE",
+                    help="MAVLink 2 signing: sign what the vehicle sends and ignore (count) every unsigned or "
+                         "wrongly signed command; the file (mode 600) holds 64 hex digits or a passphrase")
+    ve.add_argument("--send-log", metavar="FILE",
+                    help="write a CSV row per depth message sent and per thruster command received, with the "
+                         "monotonic clock (the latency benchmark joins it with the daemon's trace)")
     ve.add_argument("--initial-depth", type=_vehicle_arg("nonnegative_float"), metavar="M",
                     help="initial depth (default: [sitl] initial_depth_m, or the scenario's)")
     ve.add_argument("--initial-tank-kg", type=_vehicle_arg("nonnegative_float"), metavar="KG",

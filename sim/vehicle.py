@@ -42,6 +42,7 @@ import argparse
 import collections
 import csv
 import errno
+import heapq
 import json
 import logging
 import math
@@ -59,7 +60,7 @@ import numpy as np
 
 from bridge.clock import Clock
 from bridge.config import ConfigError
-from bridge.mavlink_link import (EndpointError, is_datagram, recv_datagram, ballast_to_servo_us, connect, depth_to_pressure_hpa,
+from bridge.mavlink_link import (EndpointError, SigningKeyError, load_signing_key, setup_signing, is_datagram, recv_datagram, ballast_to_servo_us, connect, depth_to_pressure_hpa,
                                  depth_to_relative_alt_mm, link_fd, mavlink, relays_to_ballast,
                                  servo_us_to_ballast, us_to_pwm_pct)
 from .plant import HeavePlant, PlantState, VehicleParams
@@ -164,6 +165,8 @@ class VehicleOptions:
     initial_depth_m: float | None = None   # None: [sitl] initial_depth_m
     initial_tank_kg: float | None = None   # None: [sitl] initial_tank_kg
     can: "CanOptions | None" = None        # the CAN side (see VehicleCan); None: MAVLink only
+    send_log_path: str | None = None       # CSV of every depth message sent and command received (latency)
+    signing_key_file: str | None = None    # MAVLink 2 signing: sign everything, obey only signed commands
 
 
 def _as_int(x: float) -> int | None:
@@ -215,7 +218,15 @@ class SimVehicle:
         self.initial = {"depth_m": depth0, "tank_kg": tank0, "net_buoyancy_kg": vp.net_buoyancy_kg}
         self.plant = HeavePlant(vp, PlantState(depth_m=depth0, tank_kg=tank0), substeps=self.PLANT_SUBSTEPS)
         self.rng = np.random.default_rng(s["seed"])
+        # The link between autopilot and companion computer, for depth messages: loss,
+        # jitter (and so reordering) and duplication, on a generator of its own so that
+        # impairing the link does not change the sensor's noise sequence.
+        self.link_loss, self.link_jitter_s, self.link_dup = s["depth_loss"], s["depth_jitter_s"], s["depth_duplicate"]
+        self.link_rng = np.random.default_rng([s["seed"], 1])
         self.lockstep = opt.lockstep_hz is not None
+        if self.lockstep and (self.link_loss or self.link_jitter_s or self.link_dup):
+            raise ValueError("[sitl] depth_loss, depth_jitter_s and depth_duplicate impair the free-running link; "
+                             "lockstep sends every sample exactly: set them to 0 or run free (--speedup)")
         self.can: VehicleCan | None = None
         if opt.can is not None:
             if self.lockstep and opt.can.roles:
@@ -257,6 +268,12 @@ class SimVehicle:
         self._n_sample = 0
         self._n_hb = 0
         self._delayq: collections.deque = collections.deque()
+        self._netq: list = []             # heap of (t_arrive, seq, t_stamp, depth, heave, nan): messages in flight
+        self._net_seq = 0
+        self._max_stamp_ms = -1           # the newest stamp sent: what a later one is compared with
+        self._send_log = None
+        self._n_depth_msgs = 0
+        self._n_cmds = 0
         self._stuck: dict[int, tuple[float, float]] = {}
         # lockstep
         self._ticks = 0
@@ -275,11 +292,28 @@ class SimVehicle:
                 raise OutputError(f"cannot write the trace {self.opt.trace_path}: {e.strerror or e}") from None
             self._trace = csv.writer(self._trace_file)
             self._trace.writerow(TRACE_COLUMNS)
+        if self.opt.send_log_path:
+            try:
+                self._send_log = open(self.opt.send_log_path, "w")
+            except OSError as e:
+                raise OutputError(f"cannot write the send log {self.opt.send_log_path}: {e.strerror or e}") from None
+            self._send_log.write("kind,n,stamp_ms,depth_m,peer,mono_s\n")
         if self.opt.json_path:
             parent = Path(self.opt.json_path).resolve().parent
             if not parent.is_dir():
                 raise OutputError(f"cannot write the summary {self.opt.json_path}: no directory {parent}")
+        key = None
+        if self.opt.signing_key_file:
+            try:
+                key = load_signing_key(self.opt.signing_key_file)
+            except SigningKeyError as e:
+                raise OutputError(f"--signing-key-file: {e}") from None
         conn = connect(self.endpoint, self.sysid, self.compid)
+        if key is not None:
+            # As ArduPilot with signing on: every command must be signed with our key;
+            # unsigned telemetry (a heartbeat) is still read.  The key is never logged.
+            setup_signing(conn, key, lambda name: True, self._refused_unsigned)
+            del key
         if self.can is not None:
             try:
                 self.can.open()
@@ -341,6 +375,12 @@ class SimVehicle:
             except OSError as e:
                 log.error("cannot finish the trace %s: %s", self.opt.trace_path, e)
             self._trace_file = None
+        if self._send_log is not None:
+            try:
+                self._send_log.close()
+            except OSError as e:
+                log.error("cannot finish the send log %s: %s", self.opt.send_log_path, e)
+            self._send_log = None
         if self.opt.json_path:
             try:
                 tmp = Path(str(self.opt.json_path) + ".tmp")
@@ -409,6 +449,10 @@ class SimVehicle:
                 "depth_samples_sent": c["depth_samples_sent"],
                 "depth_samples_dropped": c["depth_samples_dropped"],
                 "depth_samples_resent": c["depth_samples_resent"],
+                "depth_samples_lost": c["depth_samples_lost"],
+                "depth_samples_duplicated": c["depth_samples_duplicated"],
+                "depth_messages_late": c["depth_messages_late"],
+                "depth_messages_repeated": c["depth_messages_repeated"],
                 "servo_outputs_sent": c["servo_outputs_sent"],
                 "late_passes": c["late_passes"],
             },
@@ -446,6 +490,8 @@ class SimVehicle:
         t = min(self._n_sample / self.sensor_rate, self._n_hb * HEARTBEAT_PERIOD_S)
         if self._delayq:
             t = min(t, self._delayq[0][0])
+        if self._netq:
+            t = min(t, self._netq[0][0])
         if self.override_active:
             t = min(t, self.override_t + self.override_timeout)
         return t
@@ -455,14 +501,15 @@ class SimVehicle:
         physics, override timeout, sample, send, heartbeat).  False if the pass bound hit."""
         inf = math.inf
         pr, sr = self.phys_rate, self.sensor_rate
-        q = self._delayq
+        q, nq = self._delayq, self._netq
         for _ in range(self.MAX_EVENTS_PER_PASS):
             tp = (self._n_phys + 1) / pr
             to = self.override_t + self.override_timeout if self.override_active else inf
             ts = self._n_sample / sr
             tq = q[0][0] if q else inf
+            tn = nq[0][0] if nq else inf
             th = self._n_hb * HEARTBEAT_PERIOD_S
-            te = min(tp, to, ts, tq, th)
+            te = min(tp, to, ts, tq, tn, th)
             if te > t:
                 return True
             if tp == te:
@@ -473,6 +520,9 @@ class SimVehicle:
                 self._sample(te)
             elif tq == te:
                 self._send_delayed()
+            elif tn == te:
+                _, _, t_stamp, depth, heave, nan = heapq.heappop(nq)
+                self._send_depth(t_stamp, depth, heave, nan)
             else:
                 self._n_hb += 1
                 self._heartbeat(te)
@@ -506,7 +556,26 @@ class SimVehicle:
         if self._fault_active("depth-dropout", t_send):
             self.counts["depth_samples_dropped"] += 1
             return
-        self._send_depth(t_send, depth, heave, nan)
+        self._to_link(t_send, depth, heave, nan)
+
+    def _to_link(self, t: float, depth: float, heave: float, nan: bool) -> None:
+        """The autopilot sends a depth message stamped t; the link may lose, delay or duplicate it."""
+        rng = self.link_rng
+        if self.link_loss and rng.random() < self.link_loss:
+            self.counts["depth_samples_lost"] += 1
+            return
+        copies = 1
+        if self.link_dup and rng.random() < self.link_dup:
+            copies = 2
+            self.counts["depth_samples_duplicated"] += 1
+        if not self.link_jitter_s:
+            for _ in range(copies):
+                self._send_depth(t, depth, heave, nan)
+            return
+        for _ in range(copies):
+            heapq.heappush(self._netq, (t + float(rng.uniform(0.0, self.link_jitter_s)), self._net_seq,
+                                        t, depth, heave, nan))
+            self._net_seq += 1
 
     # -- lockstep --------------------------------------------------------------------
 
@@ -601,7 +670,15 @@ class SimVehicle:
     # -- sending ---------------------------------------------------------------------------
 
     def _send_depth(self, t: float, depth: float, heave: float, nan: bool) -> None:
+        """Send one depth message stamped t (SCALED_PRESSURE2 + GLOBAL_POSITION_INT, and the CAN frame)."""
         ms = int(round(t * 1000.0)) & 0xFFFFFFFF
+        # What a receiver that keeps the newest stamp will see: older (late) or the same (repeated).
+        if ms < self._max_stamp_ms:
+            self.counts["depth_messages_late"] += 1
+        elif ms == self._max_stamp_ms:
+            self.counts["depth_messages_repeated"] += 1
+        else:
+            self._max_stamp_ms = ms
         press = math.nan if nan else depth_to_pressure_hpa(depth, self.surface_hpa, self.vp.rho_kg_m3,
                                                             self.vp.g_m_s2)
         rel = max(-2**31, min(2**31 - 1, depth_to_relative_alt_mm(depth)))
@@ -612,6 +689,17 @@ class SimVehicle:
         if self.can is not None and self.can.depth_on:
             self.can.send_depth(depth, nan)
         self.counts["depth_samples_sent"] += 1
+        if self._send_log is not None:
+            # peer 0: no MAVLink peer heard yet, so the UDP message went nowhere (CAN frames still did)
+            self._send_log.write(f"depth,{self._n_depth_msgs},{ms},{math.nan if nan else depth!r},"
+                                 f"{int(self.heard_peer)},{time.monotonic()!r}\n")
+        self._n_depth_msgs += 1
+
+    def log_command(self) -> None:
+        """A thruster command arrived (MAVLink override or CAN frame): note when, for the latency figures."""
+        if self._send_log is not None:
+            self._send_log.write(f"cmd,{self._n_cmds},,,{int(self.heard_peer)},{time.monotonic()!r}\n")
+        self._n_cmds += 1
 
     def _thruster_us(self) -> int:
         return 1500 + 4 * self.pwm
@@ -674,7 +762,7 @@ class SimVehicle:
                     got = recv_datagram(self.conn)
                     if got is None:
                         return
-                    msgs, dropped = got
+                    msgs, dropped, _ = got
                     if dropped:
                         self.counts["bad_packets"] += 1
                 else:
@@ -710,6 +798,11 @@ class SimVehicle:
         else:
             self.by_type[mtype] += 1
 
+    def _refused_unsigned(self, name: str) -> None:
+        self.ignored["unsigned_" + name.lower()] += 1
+        self._once("unsigned:" + name, logging.WARNING, "ignoring unsigned or wrongly signed %s (counted; not "
+                   "logged again)", name)
+
     def _ignore(self, reason: str, msg) -> None:
         self.ignored[reason] += 1
         self._once("ignored:" + reason, logging.WARNING, "ignoring %s from %d/%d: %s (counted; not logged again)",
@@ -724,6 +817,7 @@ class SimVehicle:
             self._ignore("rc_override_wrong_target", msg)
             return False
         self.counts["overrides_received"] += 1
+        self.log_command()
         if self.counts["overrides_received"] == 1:
             log.info("first RC override from %d/%d", msg.get_srcSystem(), msg.get_srcComponent())
         ch = self.channels[0]
@@ -1055,6 +1149,7 @@ class VehicleCan:
             pwm = jets[[s.name for s in spec.signals["jets"]].index(self.opt.thrust)]
         pwm = int(pwm) if float(pwm).is_integer() else float(pwm)
         self.counts["thruster_received"] += 1
+        veh.log_command()
         if self.counts["thruster_received"] == 1:
             log.info("first CAN thruster command (%s)", spec.describe())
         if not veh.override_active and veh.counts["override_timeouts"]:
@@ -1095,7 +1190,9 @@ def cmd_vehicle(args) -> int:
     opts = VehicleOptions(endpoint=args.endpoint, speedup=args.speedup, lockstep_hz=args.lockstep,
                           faults=tuple(args.fault or ()), duration_s=args.duration, json_path=args.json,
                           trace_path=args.trace, initial_depth_m=initial_depth,
-                          initial_tank_kg=args.initial_tank_kg, can=_can_options(args))
+                          initial_tank_kg=args.initial_tank_kg, can=_can_options(args),
+                          send_log_path=getattr(args, "send_log", None),
+                          signing_key_file=getattr(args, "signing_key_file", None))
     try:
         veh = SimVehicle(vp, sitl, opts)
     except ValueError as e:          # ConfigError is a ValueError: both are "bad config/option"

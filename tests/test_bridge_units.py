@@ -25,13 +25,13 @@ def fs(**kw):
 
 def test_stale_depth_enters_at_once_and_clears_after_recovery_time():
     f = fs(depth_timeout_s=1.0, recovery_s=2.0)
-    assert f.update(0.0, 0.1, 5.0, 0.0) == [] and f.action() is None
+    assert f.update(0.0, 0.1, 5.0, 0.0) == () and f.action() is None
     tr = f.update(1.0, 1.05, None, 0.0)
     assert [(t.cause, t.entered) for t in tr] == [("depth_stale", True)]
     assert f.action() == "surface"
     # samples come back: still in failsafe until they have been good for 2 s
-    assert f.update(2.0, 0.05, 5.0, 0.0) == []
-    assert f.update(3.9, 0.05, 5.0, 0.0) == [] and f.action() == "surface"
+    assert f.update(2.0, 0.05, 5.0, 0.0) == ()
+    assert f.update(3.9, 0.05, 5.0, 0.0) == () and f.action() == "surface"
     tr = f.update(4.0, 0.05, 5.0, 0.0)
     assert [(t.cause, t.entered) for t in tr] == [("depth_stale", False)]
     assert f.action() is None
@@ -42,15 +42,15 @@ def test_recovery_restarts_when_the_cause_comes_back():
     f.update(0.0, 2.0, None, 0.0)
     f.update(1.0, 0.1, 5.0, 0.0)
     f.update(2.5, 1.5, None, 0.0)         # bad again: the clock restarts
-    assert f.update(3.1, 0.1, 5.0, 0.0) == []
-    assert f.update(4.5, 0.1, 5.0, 0.0) == [] and f.action() == "surface"
+    assert f.update(3.1, 0.1, 5.0, 0.0) == ()
+    assert f.update(4.5, 0.1, 5.0, 0.0) == () and f.action() == "surface"
     assert f.update(5.2, 0.1, 5.0, 0.0)[0].entered is False
 
 
 def test_max_depth_has_hysteresis():
     f = fs(max_depth_m=10.0, max_depth_hysteresis_m=1.0, recovery_s=0.0)
     assert f.update(0, 0.0, 10.5, 0.0)[0].cause == "depth_over_max"
-    assert f.update(1, 0.0, 9.5, 0.0) == [] and f.action() == "surface"   # inside the band
+    assert f.update(1, 0.0, 9.5, 0.0) == () and f.action() == "surface"   # inside the band
     assert f.update(2, 0.0, 8.9, 0.0)[0].entered is False
 
 
@@ -60,7 +60,24 @@ def test_most_severe_action_wins_and_warn_keeps_control():
     assert f.action() == "warn"
     f.update(1, 5.0, None, 4.0)
     assert f.action() == "neutral"
-    assert f.entries == {"depth_stale": 1, "depth_over_max": 0, "heartbeat_lost": 1}
+    assert f.entries == {"depth_stale": 1, "depth_over_max": 0, "heartbeat_lost": 1, "depth_frozen": 0}
+
+
+def test_a_frozen_reading_is_a_failsafe_only_when_enabled_and_only_while_samples_are_fresh():
+    off = fs()
+    assert off.update(0, 0.05, 5.0, 0.0, 100.0) == () and off.action() is None
+    f = fs(frozen_timeout_s=1.5, frozen_action="neutral", recovery_s=1.0)
+    assert f.update(0.0, 0.05, 5.0, 0.0, 1.5) == ()                  # at the limit: not yet
+    tr = f.update(0.1, 0.05, 5.0, 0.0, 1.6)
+    assert [(t.cause, t.entered) for t in tr] == [("depth_frozen", True)] and f.action() == "neutral"
+    assert "1.60 s" in tr[0].detail and "1.5 s" in tr[0].detail
+    assert f.update(0.2, 0.05, 5.0, 0.0, 0.0) == ()                  # moving again: recovery starts
+    assert f.update(1.1, 0.05, 5.0, 0.0, 0.1) == () and f.action() == "neutral"
+    assert f.update(1.2, 0.05, 5.0, 0.0, 0.1)[0].entered is False and f.action() is None
+    # A stale stream is depth_stale's business, not a frozen reading.
+    g = fs(frozen_timeout_s=1.0)
+    assert [t.cause for t in g.update(0.0, 5.0, None, 0.0, None)] == ["depth_stale"]
+    assert g.entries["depth_frozen"] == 0
 
 
 # --- depth validation ------------------------------------------------------------------
@@ -90,6 +107,17 @@ def test_depth_validator_refuses_a_sample_stamped_earlier():
     v = DepthValidator(-1.0, 100.0, 2.0, 1.0)
     v.offer(0.0, 5.0, 1000)
     assert v.offer(0.05, 5.0, 900) == "stale_stamp"
+
+
+def test_depth_validator_refuses_the_same_message_twice_and_tracks_when_the_reading_changed():
+    v = DepthValidator(-1.0, 100.0, 2.0, 1.0)
+    assert v.offer(0.0, 5.0, 1000) is None and v.changed_t == 0.0
+    assert v.offer(0.3, 5.0, 1000) == "duplicate"          # a copy must not make the reading look fresh
+    assert v.latest.t_s == 0.0 and v.rejected["duplicate"] == 1
+    assert v.offer(0.05, 5.0, 1050) is None and v.changed_t == 0.0     # same reading: not a change
+    assert v.offer(0.10, 5.01, 1100) is None and v.changed_t == 0.10
+    assert v.offer(0.15, 5.02) is None                      # no stamp (CAN): no duplicate check
+    assert v.offer(0.20, 5.02) is None and v.changed_t == 0.15
 
 
 # --- the shared MAVLink codec ----------------------------------------------------------

@@ -3,6 +3,7 @@ import hashlib
 import os
 import time
 
+import numpy as np
 import pytest
 
 from bridge.config import ConfigError
@@ -84,3 +85,35 @@ def test_only_signed_commands_are_obeyed(procs, tmp_path, mav_client):
     log = procs.log("bridge")
     assert KEY_HEX not in log
     assert "ignored unsigned or wrongly signed PARAM_SET" in log
+
+
+@pytest.mark.parametrize("daemon_key", ["same", "none", "wrong"])
+def test_the_simulated_vehicle_can_require_signed_commands(procs, tmp_path, daemon_key):
+    """With --signing-key-file the vehicle obeys only commands signed with its key (as ArduSub with
+    signing on): an unsigned or wrongly keyed daemon is ignored and the thrusters stay neutral."""
+    import json
+    port = sitl.free_udp_port()
+    vkey = key_file(tmp_path)
+    procs.vehicle(port, "--initial-depth", "1", "--speedup", "5", "--duration", "15", "--signing-key-file", str(vkey))
+    over = {"setpoint": {"source": "fixed", "depth_m": 4.0}}
+    if daemon_key != "none":
+        d = tmp_path / "daemon"
+        d.mkdir()
+        over["mavlink"] = {"signing_key_file": str(key_file(d, KEY_HEX if daemon_key == "same" else "ab" * 32))}
+    cfg = bridge_cfg(tmp_path, port, **over)
+    b = procs.bridge(cfg, "--speedup", "5", "--duration", "20", "--stats", str(tmp_path / "stats.json"))
+    assert b.wait(30) == 0, procs.log("bridge")
+    v = json.loads((tmp_path / "vehicle.json").read_text())
+    c = v["counters"]
+    tr = sitl.read_trace(tmp_path / "vehicle.csv")
+    if daemon_key == "same":
+        assert c["overrides_received"] > 40 and c["commands_accepted"] >= 1
+        assert not any(k.startswith("unsigned_") for k in c["ignored"]), c["ignored"]
+        assert np.max(tr["pwm_cmd"]) > 0 and v["final"]["depth_m"] > 2.0     # it flew towards 4 m
+    else:
+        assert c["overrides_received"] == 0 and c["commands_acked"] == 0
+        assert c["ignored"].get("unsigned_rc_channels_override", 0) > 40, c["ignored"]
+        assert c["ignored"].get("unsigned_command_long", 0) >= 1, c["ignored"]
+        assert np.all(tr["pwm_cmd"] == 0) and np.all(tr["ballast_cmd"] == 0)
+        assert "ignoring unsigned or wrongly signed RC_CHANNELS_OVERRIDE" in procs.log("vehicle")
+    assert KEY_HEX not in procs.log("vehicle")
