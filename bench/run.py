@@ -1,4 +1,5 @@
-"""Benchmarks: the controller's step, the paper's 300 s run, a 24 h mission.
+"""Benchmarks: the controller's step, a daemon tick, the paper's 300 s run, a 24 h mission, the real
+loop at 10 to 400 Hz, end-to-end latency over UDP and CAN, a soak of hours at speedup, and fleet scale.
 
     .venv/bin/python bench/run.py --out out/bench            (make bench)
     .venv/bin/python bench/run.py --out out/bench --only step
@@ -33,6 +34,8 @@ from controller.complementary import ComplementaryController  # noqa: E402
 from sim.scenarios import SCENARIOS, run  # noqa: E402
 from sim.vehicle_config import load_vehicle  # noqa: E402
 from bench.daemon_bench import bench_loop, bench_tick  # noqa: E402
+from bench.latency import bench_latency  # noqa: E402
+from bench.soak import bench_soak  # noqa: E402
 
 
 def _percentile(xs: list[float], q: float) -> float:
@@ -198,6 +201,8 @@ BENCHMARKS: dict[str, Callable[[argparse.Namespace], dict]] = {
     "paper-neutral": bench_paper_neutral,
     "mission-24h": bench_mission_24h,
     "loop": bench_loop,
+    "latency": bench_latency,
+    "soak": bench_soak,
 }
 
 

@@ -12,13 +12,14 @@ tick count times the period.
 from __future__ import annotations
 
 import gc
+from array import array
 import logging
 import math
 import select
 import signal
 import statistics
+import sys
 import time
-from collections import deque
 from dataclasses import replace
 
 from controller import make_controller
@@ -49,8 +50,38 @@ log = logging.getLogger("depth-bridge")
 
 TRACE_COLUMNS = ("t_s", "setpoint_m", "depth_m", "heave_m_s", "tank_kg", "u_c_n", "u1_kg_s", "u2_n",
                  "ballast_cmd", "pwm_cmd", "saturated", "failsafe", "sample_age_s", "lateness_s",
-                 "samples_accepted", "sample_rx_mono_s", "tx_mono_s")
+                 "samples_accepted", "sample_rx_mono_s", "start_mono_s", "tx_mono_s")
 FAILSAFE_CODES = {None: 0, "warn": 1, "neutral": 2, "surface": 3}
+GIL_SWITCH_S = 0.0005
+
+
+class Window:
+    """The last n values (tick lateness), in memory allocated once.
+
+    A deque of floats grows by about 32 bytes a value until it is full (hours
+    at 10 Hz), which a soak test cannot tell from a leak; this does not grow.
+    """
+
+    def __init__(self, n: int):
+        self.n = n
+        self.count = 0
+        self._a = array("d", bytes(8 * n))
+
+    def append(self, x: float) -> None:
+        self._a[self.count % self.n] = x
+        self.count += 1
+
+    def values(self) -> list[float]:
+        """All values held, in no particular order."""
+        return self._a[:self.count].tolist() if self.count < self.n else self._a.tolist()
+
+    def recent(self, k: int) -> list[float]:
+        """The last k values, oldest first (one C-level copy: safe to call from another thread)."""
+        k = min(k, self.count, self.n)
+        i = self.count % self.n
+        if k <= i:
+            return self._a[i - k:i].tolist()
+        return self._a[self.n - (k - i):].tolist() + self._a[:i].tolist()
 
 
 class Daemon:
@@ -105,7 +136,7 @@ class Daemon:
         self.overruns = 0
         self.skipped_ticks = 0
         self.stale_ticks = 0
-        self.lateness = deque(maxlen=100_000)
+        self.lateness = Window(100_000)
         self.max_lateness_s = 0.0
         self.last_out = None
         self.last_cmd = (0, 0)
@@ -218,6 +249,11 @@ class Daemon:
         # the collector's reach, so a full collection walks only what the run allocates.
         gc.collect()
         gc.freeze()
+        # The flight log's writer and the CAN and Zenoh receive threads run Python too.
+        # When the loop wakes for a deadline it waits for the GIL until the holder's
+        # switch interval ends: 5 ms by default, more than a 400 Hz period.  Half a
+        # millisecond bounds that wait (measured in make bench, section soak).
+        sys.setswitchinterval(GIL_SWITCH_S)
         self.clock.restart()
         self.hb_clock.restart()
         try:
@@ -356,8 +392,12 @@ class Daemon:
         self._send(ballast, pwm, t_s)
         self.actuators.check(t_s)
         if self._trace:
-            rx = self.clock.to_monotonic(sample.t_s) if sample is not None else math.nan
-            self._write_trace(t_s, zd, depth, out, ballast, pwm, action, age, lateness_s, rx, time.monotonic())
+            # On the monotonic clock, for the latency benchmark: when the sample came, when
+            # this tick began (its deadline plus its lateness), when its commands had left.
+            to_mono = self.clock.to_monotonic
+            rx = to_mono(sample.t_s) if sample is not None else math.nan
+            self._write_trace(t_s, zd, depth, out, ballast, pwm, action, age, lateness_s, rx, to_mono(now_s),
+                              time.monotonic())
         if self._tick_listeners:
             rec = TickRecord(t_s, zd, depth, out, ballast, pwm, action, age, lateness_s)
             for t in self._tick_listeners:
@@ -371,7 +411,7 @@ class Daemon:
         if self.node is not None:
             self.node.heartbeat(state)
 
-    def _write_trace(self, t, zd, depth, out, ballast, pwm, action, age, late, rx_mono, tx_mono) -> None:
+    def _write_trace(self, t, zd, depth, out, ballast, pwm, action, age, late, rx_mono, start_mono, tx_mono) -> None:
         nan = math.nan
         if out is None:
             uc = u1 = u2 = nan
@@ -381,7 +421,7 @@ class Daemon:
         self._trace.write(f"{t!r},{zd!r},{nan if depth is None else depth!r},nan,nan,{uc!r},{u1!r},{u2!r},"
                           f"{ballast},{pwm},{sat},{FAILSAFE_CODES[action]},"
                           f"{nan if age is None else age!r},{late!r},{self.validator.accepted},{rx_mono!r},"
-                          f"{tx_mono!r}\n")
+                          f"{start_mono!r},{tx_mono!r}\n")
 
     def _report_failsafe(self, tr) -> None:
         if tr.entered:
@@ -399,7 +439,7 @@ class Daemon:
         return mavlink.MAV_STATE_ACTIVE
 
     def stats(self) -> dict:
-        lat = sorted(self.lateness)
+        lat = sorted(self.lateness.values())
         n = len(lat)
         return {
             "ticks": self.ticks, "overruns": self.overruns, "skipped_ticks": self.skipped_ticks,
@@ -415,7 +455,7 @@ class Daemon:
 
     def summary(self) -> None:
         s = self.stats()
-        lat = list(self.lateness)[-1000:]
+        lat = self.lateness.recent(1000)
         med = statistics.median(lat) * 1e3 if lat else 0.0
         sample = self.validator.latest
         rej = sum(s["samples_rejected"].values())

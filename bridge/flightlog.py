@@ -91,6 +91,7 @@ class FlightLog(Transport):
         self._records: deque = deque()
         self._frames: deque = deque()
         self.lost = 0
+        self.queue_max = 0           # the most records + frames waiting at one drain (bounded: QUEUE_MAX each)
         self.written_records = 0
         self.written_frames = 0
         self._stop = threading.Event()
@@ -124,11 +125,15 @@ class FlightLog(Transport):
 
     def counters(self) -> dict:
         return {"records": self.written_records, "frames": self.written_frames, "lost": self.lost,
+                "queue_max": self.queue_max,
                 "files": [p.name for p in self._jsonl.paths + self._tlog.paths]}
 
     # -- the writer thread --------------------------------------------------------------
     def _drain(self) -> None:
         recs, frames = self._records, self._frames
+        waiting = len(recs) + len(frames)
+        if waiting > self.queue_max:
+            self.queue_max = waiting
         parts = []
         while recs:
             r = recs.popleft()

@@ -31,7 +31,6 @@ import math
 import threading
 import time
 from collections import deque
-from itertools import islice
 
 import zenoh
 
@@ -269,7 +268,7 @@ class ZenohTransport(Transport):
         d, c = self.daemon, self.cfg
         rec = self._last
         state = telemetry_record(self.vehicle, self._seq, rec, time.time()) if rec is not None else None
-        lat = sorted(islice(reversed(d.lateness), 1000))   # one C-level copy: the loop cannot mutate it meanwhile
+        lat = sorted(d.lateness.recent(1000))
         n = len(lat)
         z = c["zenoh"]
         return {

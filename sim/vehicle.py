@@ -671,6 +671,7 @@ class SimVehicle:
 
     def _send_depth(self, t: float, depth: float, heave: float, nan: bool) -> None:
         """Send one depth message stamped t (SCALED_PRESSURE2 + GLOBAL_POSITION_INT, and the CAN frame)."""
+        mono = time.monotonic()             # before the send: the receiver may stamp it before we return
         ms = int(round(t * 1000.0)) & 0xFFFFFFFF
         # What a receiver that keeps the newest stamp will see: older (late) or the same (repeated).
         if ms < self._max_stamp_ms:
@@ -692,7 +693,7 @@ class SimVehicle:
         if self._send_log is not None:
             # peer 0: no MAVLink peer heard yet, so the UDP message went nowhere (CAN frames still did)
             self._send_log.write(f"depth,{self._n_depth_msgs},{ms},{math.nan if nan else depth!r},"
-                                 f"{int(self.heard_peer)},{time.monotonic()!r}\n")
+                                 f"{int(self.heard_peer)},{mono!r}\n")
         self._n_depth_msgs += 1
 
     def log_command(self) -> None:

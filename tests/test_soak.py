@@ -1,0 +1,37 @@
+"""A long run at speedup: 30 simulated minutes at 30x, with the flight log on, as deployed.
+
+The figures behind each bound are in bench/soak.py (make bench runs it for 3
+simulated hours).  What a leak, a drifting loop or an unbounded queue would
+look like here:
+
+* a leak of 60 bytes a tick is 1 MB over these 18 000 ticks;
+* a loop on relative sleeps would lose ticks against duration x rate;
+* a queue the writer does not keep up with would grow past a few flush
+  intervals' worth of records, then lose them.
+"""
+from pathlib import Path
+
+import pytest
+
+from bench.soak import run_soak
+
+pytestmark = pytest.mark.integration
+
+
+def test_half_an_hour_at_30x_no_growth_no_drift_bounded_queues(tmp_path):
+    r = run_soak(0.5, 30.0, Path(tmp_path))
+    # The loop: every deadline accounted for, on exact multiples of the period, ending at the duration.
+    assert r["ticks"] + r["skipped_ticks"] == r["ticks_expected"], r
+    assert r["tick_times_exact"] and r["last_tick_t_s"] == pytest.approx(1800.0)
+    # 3.3 ms of wall time is a whole period at 30x: a busy CI machine may cost a few,
+    # a loop that falls behind would cost thousands.
+    assert r["overruns"] <= 0.01 * r["ticks"], r["overruns"]
+    assert r["lateness_median_last_tenth_ms"] <= r["lateness_median_first_tenth_ms"] + 0.5, r
+    # Memory after the warm-up (the first quarter): flat, both processes.
+    assert r["daemon_memory"]["growth_kb"] < 1024, r["daemon_memory"]
+    assert r["vehicle_memory"]["growth_kb"] < 1024, r["vehicle_memory"]
+    # The flight log kept up: every tick written, nothing lost, the queue drained at each flush
+    # (0.5 s of wall time is 150 ticks and about 600 MAVLink frames at 30x).
+    assert r["flightlog_lost"] == 0
+    assert r["flightlog_records"] >= r["ticks"]
+    assert r["flightlog_queue_max"] < 5000, r["flightlog_queue_max"]
