@@ -108,21 +108,27 @@ def _cpu_s(pid: int) -> float | None:
         return None
 
 
-def run_loop(rate_hz: float, duration_s: float, tmp: Path, sensor_hz: float = 20.0) -> dict:
-    """The real daemon against the real SITL vehicle at one control rate, on the wall clock."""
+def run_loop(rate_hz: float, duration_s: float, tmp: Path, sensor_hz: float = 20.0, code_root: Path | None = None) -> dict:
+    """The real daemon against the real SITL vehicle at one control rate, on the wall clock.
+
+    ``code_root``: run both programs from another checkout of the project (the
+    before/after comparison runs an earlier commit's code beside this one)."""
+    where = {} if code_root is None else {"extra_env": {"PYTHONPATH": str(code_root)}, "cwd": str(code_root)}
+    conf = Path(code_root) / "config" if code_root is not None else sitl.CONFIG_DIR   # each version's own schema
     port = sitl.free_udp_port()
-    cfg = sitl.write_config(tmp / f"b{rate_hz:g}.toml", mavlink={"endpoint": f"udpout:127.0.0.1:{port}"},
+    cfg = sitl.write_config(tmp / f"b{rate_hz:g}.toml", base=conf / "bridge.toml",
+                            mavlink={"endpoint": f"udpout:127.0.0.1:{port}"},
                             setpoint={"source": "fixed", "depth_m": 5.0}, controller={"rate_hz": float(rate_hz)},
                             log={"summary_period_s": 3600.0})
-    vcfg = sitl.write_config(tmp / "v.toml", base=Path(sitl.CONFIG_DIR / "vehicle.toml"),
-                             sitl={"sensor_rate_hz": sensor_hz})
+    vcfg = sitl.write_config(tmp / "v.toml", base=conf / "vehicle.toml", sitl={"sensor_rate_hz": sensor_hz})
     stats_f, trace_f = tmp / f"stats{rate_hz:g}.json", tmp / f"trace{rate_hz:g}.csv"
     vehicle = sitl.start(["-m", "sim.cli", "vehicle", "--config", str(vcfg), "--endpoint",
-                          f"udpin:127.0.0.1:{port}", "--initial-depth", "5"], log_path=tmp / "vehicle.log")
+                          f"udpin:127.0.0.1:{port}", "--initial-depth", "5"], log_path=tmp / "vehicle.log", **where)
     time.sleep(0.5)
+    env = dict(os.environ, **where.get("extra_env", {}))
     bridge = subprocess.Popen([sys.executable, "-m", "bridge.cli", "run", "--config", str(cfg), "--duration",
                                str(duration_s), "--stats", str(stats_f), "--trace", str(trace_f)],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, cwd=where.get("cwd"))
     rss = []
     t0 = time.monotonic()
     while True:                              # wait4, not Popen.poll: it hands back the child's rusage

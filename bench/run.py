@@ -36,6 +36,7 @@ from sim.vehicle_config import load_vehicle  # noqa: E402
 from bench.daemon_bench import bench_loop, bench_tick  # noqa: E402
 from bench.latency import bench_latency  # noqa: E402
 from bench.soak import bench_soak  # noqa: E402
+from bench.before_after import bench_before_after  # noqa: E402
 
 
 def _percentile(xs: list[float], q: float) -> float:
@@ -203,6 +204,7 @@ BENCHMARKS: dict[str, Callable[[argparse.Namespace], dict]] = {
     "loop": bench_loop,
     "latency": bench_latency,
     "soak": bench_soak,
+    "before-after": bench_before_after,
 }
 
 

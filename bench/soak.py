@@ -106,6 +106,7 @@ def run_soak(hours: float, speedup: float, tmp: Path, rate_hz: float = 10.0) -> 
         "lateness_median_last_tenth_ms": float(np.median(late[-(n // 10):]) * 1e3 / speedup) if n else None,
         "daemon_memory": mem(1), "vehicle_memory": mem(3),
         "daemon_cpu_pct": cpu(2), "vehicle_cpu_pct": cpu(4),
+        "flightlog_tick_lines": n,
         "flightlog_records": fl.get("records"), "flightlog_lost": fl.get("lost"),
         "flightlog_queue_max": fl.get("queue_max"), "flightlog_files": len(fl.get("files", [])),
         "samples_accepted": st["samples_accepted"], "failsafe_entries": st["failsafe_entries"],
@@ -127,7 +128,7 @@ def bench_soak(opts) -> dict:
          f"{dm['slope_kb_per_sim_hour']:+.1f}", "kB, kB per sim. hour", "warm-up: the first quarter"),
         ("soak: vehicle RSS after warm-up / end", f"{vm['kb_after_warmup']} / {vm['kb_end']}", "kB", ""),
         ("soak: flight log deepest queue, lost", f"{r['flightlog_queue_max']}, {r['flightlog_lost']}", "records",
-         f"{r['flightlog_records']} records written"),
+         f"{r['flightlog_tick_lines']} tick records on disk for {r['ticks']} ticks"),
     ]
     return {"rows": rows, **r}
 

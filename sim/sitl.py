@@ -68,10 +68,10 @@ def write_config(path: Path, base: Path = DEFAULT_BRIDGE_FILE, **overrides: dict
     return Path(path)
 
 
-def start(args: list[str], log_path: Path | None = None, **kw) -> subprocess.Popen:
+def start(args: list[str], log_path: Path | None = None, extra_env: dict | None = None, **kw) -> subprocess.Popen:
     """Start `python -m MODULE ...` with output to a log file (or inherited)."""
     out = open(log_path, "w") if log_path else None
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    env = dict(os.environ, PYTHONUNBUFFERED="1", **(extra_env or {}))
     p = subprocess.Popen([sys.executable, *args], stdout=out or None, stderr=subprocess.STDOUT if out else None,
                          env=env, **kw)
     p._log_file = out  # closed by stop()

@@ -33,5 +33,5 @@ def test_half_an_hour_at_30x_no_growth_no_drift_bounded_queues(tmp_path):
     # The flight log kept up: every tick written, nothing lost, the queue drained at each flush
     # (0.5 s of wall time is 150 ticks and about 600 MAVLink frames at 30x).
     assert r["flightlog_lost"] == 0
-    assert r["flightlog_records"] >= r["ticks"]
+    assert r["flightlog_tick_lines"] == r["ticks"]
     assert r["flightlog_queue_max"] < 5000, r["flightlog_queue_max"]

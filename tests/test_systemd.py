@@ -110,11 +110,13 @@ def _fly_as_nobody(tmp_path):
         os.setgid(NOBODY)
         os.setuid(NOBODY)
 
-    python, env = interpreter_for_nobody(drop)
-    bridge = subprocess.Popen([python, "-m", "bridge.cli", "run", "--config", str(cfg), "--speedup", "5",
-                               "--log-dir", str(logdir)], preexec_fn=drop, env=env, cwd=str(Path(__file__).parent.parent),
-                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    bridge = None
     try:
+        python, env = interpreter_for_nobody(drop)
+        bridge = subprocess.Popen([python, "-m", "bridge.cli", "run", "--config", str(cfg), "--speedup", "5",
+                                   "--log-dir", str(logdir)], preexec_fn=drop, env=env,
+                                  cwd=str(Path(__file__).parent.parent), stdout=subprocess.PIPE,
+                                  stderr=subprocess.STDOUT, text=True)
         time.sleep(6.0)
         status = Path(f"/proc/{bridge.pid}/status").read_text()
         uids = re.search(r"^Uid:\s+(.*)$", status, re.M).group(1).split()
@@ -123,7 +125,7 @@ def _fly_as_nobody(tmp_path):
         bridge.send_signal(signal.SIGTERM)
         out, _ = bridge.communicate(timeout=10)
     finally:
-        if bridge.poll() is None:
+        if bridge is not None and bridge.poll() is None:
             bridge.kill()
             bridge.wait()
         sitl.stop(vehicle)
