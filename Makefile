@@ -9,7 +9,7 @@ STAMP  := $(VENV)/.installed-stamp
 OUT    := out
 BUS    ?= mavlink
 
-.PHONY: demo test bench scenarios clean
+.PHONY: demo test bench fuzz scenarios clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -28,6 +28,12 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) bench/run.py --out $(OUT)/bench
+
+# Coverage-guided fuzzing with atheris (an optional extra): FUZZ_RUNS inputs per harness.
+FUZZ_RUNS ?= 200000
+fuzz: $(STAMP)
+	$(PY) -m pip install --quiet -e '.[fuzz]'
+	$(PY) fuzz/run.py --runs $(FUZZ_RUNS)
 
 clean:
 	rm -rf $(OUT) .pytest_cache

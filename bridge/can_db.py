@@ -76,8 +76,10 @@ def load_database(path: str | Path):
         return cantools.database.load_file(str(path), database_format="dbc")
     except FileNotFoundError:
         raise ConfigError(f"{path}: no such DBC file") from None
+    except OSError as e:                 # a directory (dbc_file = ""), no permission, ...
+        raise ConfigError(f"{path}: cannot read the DBC file: {e.strerror or e}") from None
     except (cantools.database.UnsupportedDatabaseFormatError, ValueError, KeyError) as e:
-        raise ConfigError(f"{path}: not a valid DBC file: {e}") from None
+        raise ConfigError(f"{path}: not a valid DBC file: {' '.join(str(e).split())}") from None   # one line
 
 
 @dataclass
@@ -128,7 +130,10 @@ class CanMap:
                     roles: tuple[str, ...] = ("depth", "ballast", "thruster", "status", "heartbeat")) -> "CanMap":
         """Build and check the mapping; ConfigError names the key and what the DBC has."""
         path = resolve_dbc(c["dbc_file"], config_path)
-        db = load_database(path)
+        try:
+            db = load_database(path)
+        except ConfigError as e:         # name the config file and key too, not only the DBC
+            raise ConfigError(f"{where}dbc_file = {c['dbc_file']!r}: {e}") from None
         names = sorted(m.name for m in db.messages)
 
         def frame(key: str):

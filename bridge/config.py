@@ -82,7 +82,10 @@ def _check_value(where: str, k: Key, value: Any) -> Any:
     if isinstance(value, bool) and bool not in want:
         raise bad("wrong type")
     if float in want and isinstance(value, int) and not isinstance(value, bool):
-        value = float(value)
+        try:
+            value = float(value)
+        except OverflowError:            # TOML integers have no size limit in tomllib
+            raise bad("not a finite number") from None
     if not isinstance(value, want):
         raise bad("wrong type")
     if isinstance(value, float) and not math.isfinite(value):
@@ -149,6 +152,10 @@ def load_toml(path: str | Path) -> dict:
         raise ConfigError(f"{p}: is a directory, not a config file") from None
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{p}: not valid TOML: {e}") from None
+    except UnicodeDecodeError as e:      # tomllib decodes the bytes itself and lets this through
+        raise ConfigError(f"{p}: not valid TOML: not UTF-8 text ({e.reason} at byte {e.start})") from None
+    except OSError as e:                 # unreadable: permissions, a device, ...
+        raise ConfigError(f"{p}: cannot read the config file: {e.strerror or e}") from None
 
 
 def load(path: str | Path, schema: Iterable[Section]) -> dict[str, dict[str, Any]]:

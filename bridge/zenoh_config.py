@@ -89,10 +89,14 @@ def session_config(*, mode: str | None = None, connect: list[str] | None = None,
         path = Path(config_file)
         if not path.is_file():
             raise ConfigError(f"{where}: Zenoh config file {path} does not exist")
+        depth = _nesting_depth(path.read_bytes().decode("utf-8", "replace"))
+        if depth > MAX_JSON5_DEPTH:      # zenoh's json5 parser overflows its stack (SIGSEGV) at ~10^4 levels
+            raise ConfigError(f"{where}: Zenoh config file {path}: objects and arrays nested {depth} deep; "
+                              f"at most {MAX_JSON5_DEPTH}")
         try:
             zc = zenoh.Config.from_file(str(path))
         except Exception as e:           # zenoh names the bad key; unknown keys are refused
-            raise ConfigError(f"{where}: Zenoh config file {path}: {e}") from None
+            raise ConfigError(f"{where}: Zenoh config file {path}: {_one_line(e)}") from None
         for k in _PATH_KEYS:
             v = _get(zc, k)
             if isinstance(v, str) and v and not Path(v).is_absolute():
@@ -123,8 +127,30 @@ def session_config(*, mode: str | None = None, connect: list[str] | None = None,
     except ConfigError:
         raise
     except Exception as e:
-        raise ConfigError(f"{where}: bad Zenoh setting: {e}") from None
+        raise ConfigError(f"{where}: bad Zenoh setting: {_one_line(e)}") from None
     return zc
+
+
+MAX_JSON5_DEPTH = 128
+_JSON5_TOKENS = re.compile(r'"(?:\\.|[^"\\])*"|\'(?:\\.|[^\'\\])*\'|//[^\n]*|/\*.*?\*/|[\[\]{}]', re.S)
+
+
+def _nesting_depth(text: str) -> int:
+    """How deep objects and arrays nest in a json5 text (brackets in strings and comments do not count)."""
+    depth = top = 0
+    for m in _JSON5_TOKENS.finditer(text):
+        t = m.group()
+        if t in "{[":
+            depth += 1
+            top = max(top, depth)
+        elif t in "}]":
+            depth -= 1
+    return top
+
+
+def _one_line(e: BaseException) -> str:
+    """Zenoh's parse errors span several lines (a caret diagram): one line for the log."""
+    return " ".join(str(e).split())
 
 
 def effective_mode(zc) -> str:
@@ -289,7 +315,10 @@ def parse_command(name: str, payload: bytes | None) -> dict:
     z = doc["depth_m"]
     if isinstance(z, bool) or not isinstance(z, (int, float)):
         raise CommandError("invalid", f"depth_m = {z!r}: must be a number")
-    z = float(z)
+    try:
+        z = float(z)
+    except OverflowError:                # an integer literal beyond the float range
+        raise CommandError("invalid", f"depth_m = {doc['depth_m']}: not a finite number") from None
     if z != z or z in (float("inf"), float("-inf")):
         raise CommandError("invalid", f"depth_m = {z!r}: not a finite number")
     return {"depth_m": z}

@@ -231,7 +231,11 @@ class ZenohTransport(Transport):
         with self._lock:
             r = self.c_zenoh["commands_refused"]
             r[kind] = r.get(kind, 0) + 1
-        log.warning("zenoh: command %s refused: %s", name, reason)
+            first = r[kind] == 1
+        # Once per kind at warning, as for MAVLink and CAN: a flood of bad commands must
+        # not flood the log.  Every one is still counted, answered and an event.
+        log.log(logging.WARNING if first else logging.DEBUG, "zenoh: command %s refused: %s%s", name, reason,
+                " (further ones of this kind are counted, logged at debug level)" if first else "")
         self._queue_event("command_refused", f"command {name} refused: {reason}", "warning")
         try:
             query.reply_err(dumps(self._answer(name, False, reason)), encoding=self._json)
@@ -244,6 +248,10 @@ class ZenohTransport(Transport):
             self.c_zenoh["commands_received"] += 1
         key = str(query.key_expr)
         name = key.rsplit("/", 1)[-1]
+        if not key.isprintable():
+            # Zenoh keys may hold newlines and terminal escapes: never into the log or the events as they are.
+            self._refuse(query, repr(name), "unknown_command", f"a command key is printable text, not {key!r}")
+            return
         if key != self.keys["cmd"][:-1] + name or "*" in name:
             self._refuse(query, name, "unknown_command",
                          f"a command names one vehicle and one command: auv/{self.vehicle}/depth/cmd/"
