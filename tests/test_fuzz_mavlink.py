@@ -53,7 +53,7 @@ def valid_frame(ap, depth_m=5.0) -> bytes:
     return msg.pack(ap.mav)
 
 
-@settings(max_examples=N_EXAMPLES, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=N_EXAMPLES, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(data=st.binary(min_size=0, max_size=300))
 def test_random_bytes(rig, data):
     node, validator, raw, port, *_ = rig
@@ -64,7 +64,7 @@ def test_random_bytes(rig, data):
         assert math.isfinite(validator.latest.depth_m) and -1.0 <= validator.latest.depth_m <= 300.0
 
 
-@settings(max_examples=N_EXAMPLES, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=N_EXAMPLES, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(cut=st.integers(min_value=1, max_value=40), flip=st.integers(min_value=0, max_value=8 * 40 - 1))
 def test_truncated_and_bit_flipped_frames_are_never_used(rig, cut, flip):
     node, validator, raw, port, ap, _, clock = rig
@@ -81,7 +81,7 @@ def test_truncated_and_bit_flipped_frames_are_never_used(rig, cut, flip):
         assert bytes(b) == good or i // 8 < 1      # only the start-of-frame magic is outside the CRC
 
 
-@settings(max_examples=N_EXAMPLES, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=N_EXAMPLES, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(p=st.one_of(st.just(math.nan), st.just(math.inf), st.just(-math.inf),
                    st.floats(min_value=-1e30, max_value=1e30, allow_nan=False)))
 def test_absurd_values_in_valid_frames(rig, p):
