@@ -37,6 +37,7 @@ from bench.daemon_bench import bench_loop, bench_tick  # noqa: E402
 from bench.latency import bench_latency  # noqa: E402
 from bench.soak import bench_soak  # noqa: E402
 from bench.before_after import bench_before_after  # noqa: E402
+from bench.fleet import bench_fleet  # noqa: E402
 
 
 def _percentile(xs: list[float], q: float) -> float:
@@ -205,6 +206,7 @@ BENCHMARKS: dict[str, Callable[[argparse.Namespace], dict]] = {
     "latency": bench_latency,
     "soak": bench_soak,
     "before-after": bench_before_after,
+    "fleet": bench_fleet,
 }
 
 
@@ -240,6 +242,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--neutral-repeats", type=int, default=7)
     ap.add_argument("--mission-hours", type=float, default=24.0)
     ap.add_argument("--mission-repeats", type=int, default=2)
+    ap.add_argument("--fleet-n", default=None, help="fleet sizes to try, e.g. 1,5,10,20,30,40 (the default)")
+    ap.add_argument("--fleet-duration", type=float, default=None, help="steady window per fleet size, s (30)")
     ap.add_argument("--quick", action="store_true", help="short runs (a check of the bench itself, not figures)")
     return ap
 

@@ -185,8 +185,11 @@ class CanTransport(Transport, ActuatorSink):
     def counters(self) -> dict:
         out = dict(self._counters)
         out.update(self.link.counters)
-        out["connected"] = self.link.connected.is_set()
+        # Once closed: whether the bus was up when the daemon stopped.
+        up = getattr(self, "_up_at_close", None)
+        out["connected"] = self.link.connected.is_set() if up is None else up
         return out
 
     def close(self) -> None:
+        self._up_at_close = self.link.connected.is_set()
         self.link.close()

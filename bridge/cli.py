@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 
 from .config import ConfigError
@@ -83,5 +84,20 @@ def main(argv=None) -> int:
         return 0
 
 
+def entry() -> None:
+    """The depth-bridge command: main(), then out without the interpreter's finalisation.
+
+    By the time main() returns, the daemon has sent neutral commands and
+    closed its log, trace, stats and sessions.  What finalisation would add is
+    a chance for a native thread (Zenoh's) to touch Python while it is torn
+    down, which aborts the process: a clean stop reported to systemd as a crash.
+    """
+    rc = main()
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(rc)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

@@ -479,12 +479,6 @@ class Daemon:
             self.event("stop", f"depth-bridge stopped ({self.stop_reason or 'exit'}): neutral", "notice")
         except Exception as e:
             log.error("could not report the stop: %r", e)
-        stats = self.stats()
-        log.info("stopped (%s): %s", self.stop_reason or "exit", stats)
-        if self.stats_path:
-            import json
-            with open(self.stats_path, "w") as f:
-                json.dump(stats | {"stop_reason": self.stop_reason, "period_s": self.period_s}, f, indent=1)
         if self._trace:
             self._trace.close()
         for t in reversed(self.transports):
@@ -492,3 +486,11 @@ class Daemon:
                 t.close()
             except Exception as e:
                 log.error("%s: close failed: %r", t.name, e)
+        # After the transports closed: their counters include what left while closing
+        # (the stop event, the flight log's last records).
+        stats = self.stats()
+        log.info("stopped (%s): %s", self.stop_reason or "exit", stats)
+        if self.stats_path:
+            import json
+            with open(self.stats_path, "w") as f:
+                json.dump(stats | {"stop_reason": self.stop_reason, "period_s": self.period_s}, f, indent=1)

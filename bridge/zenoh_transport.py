@@ -439,7 +439,13 @@ class ZenohTransport(Transport):
             return
         try:
             time.sleep(0.05)                # let the last event leave before the links close
-            self._token.undeclare()
+            # Undeclare everything that holds a Python callback before the session goes:
+            # a callback dropped by a native thread while the interpreter shuts down
+            # aborts the process (seen as exit -6 with many daemons stopped at once).
+            for ent in (self._token, self._q_status, self._q_cmd, self._pub_tel, self._pub_ev):
+                if ent is not None:
+                    ent.undeclare()
+            self._token = self._q_status = self._q_cmd = self._pub_tel = self._pub_ev = None
             s.close()
         except Exception as e:
             log.warning("zenoh: close: %r", e)
