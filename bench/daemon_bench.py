@@ -22,6 +22,8 @@ from bridge.mavlink_link import connect, override_channels, pwm_pct_to_us
 from controller.complementary import ComplementaryController
 from sim import sitl
 
+from bench.procfs import cpu_s, rss_kb
+
 
 def _pct(xs, q):
     s = sorted(xs)
@@ -87,27 +89,6 @@ def bench_tick(opts) -> dict:
     return {"rows": rows, "tick_us": tt, "bare_us": tb}
 
 
-def _rss_kb(pid: int) -> int | None:
-    try:
-        with open(f"/proc/{pid}/status") as f:
-            for line in f:
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1])
-    except OSError:
-        return None
-    return None
-
-
-def _cpu_s(pid: int) -> float | None:
-    """utime + stime of a running process, from /proc (10 ms resolution)."""
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            fields = f.read().rsplit(")", 1)[1].split()
-        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-    except (OSError, IndexError, ValueError):
-        return None
-
-
 def run_loop(rate_hz: float, duration_s: float, tmp: Path, sensor_hz: float = 20.0, code_root: Path | None = None) -> dict:
     """The real daemon against the real SITL vehicle at one control rate, on the wall clock.
 
@@ -137,7 +118,7 @@ def run_loop(rate_hz: float, duration_s: float, tmp: Path, sensor_hz: float = 20
             bridge.returncode = os.waitstatus_to_exitcode(status)
             break
         time.sleep(1.0)
-        r, c = _rss_kb(bridge.pid), _cpu_s(bridge.pid)
+        r, c = rss_kb(bridge.pid), cpu_s(bridge.pid)
         if r is not None and c is not None:
             rss.append((round(time.monotonic() - t0, 1), r, c))
         if time.monotonic() - t0 > duration_s + 30:

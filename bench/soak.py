@@ -33,7 +33,7 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from bench.daemon_bench import _cpu_s, _rss_kb  # noqa: E402
+from bench.procfs import cpu_s, rss_kb  # noqa: E402
 from sim import sitl  # noqa: E402
 
 
@@ -61,8 +61,8 @@ def run_soak(hours: float, speedup: float, tmp: Path, rate_hz: float = 10.0) -> 
         limit = duration_s / speedup + 60.0
         while bridge.poll() is None and time.monotonic() - t0 < limit:
             time.sleep(1.0)
-            row = (time.monotonic() - t0, _rss_kb(bridge.pid), _cpu_s(bridge.pid), _rss_kb(vehicle.pid),
-                   _cpu_s(vehicle.pid))
+            row = (time.monotonic() - t0, rss_kb(bridge.pid), cpu_s(bridge.pid), rss_kb(vehicle.pid),
+                   cpu_s(vehicle.pid))
             if None not in row:
                 samples.append(row)
         if bridge.poll() is None:

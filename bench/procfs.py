@@ -1,0 +1,68 @@
+"""What the benchmarks read of a running process from /proc: CPU time, per thread too, and memory."""
+from __future__ import annotations
+
+import os
+
+CLK_TCK = os.sysconf("SC_CLK_TCK")
+
+
+def cpu_s(pid: int) -> float | None:
+    """utime + stime of a process (all threads), from /proc/PID/stat."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / CLK_TCK
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def thread_cpu_s(pid: int) -> dict[int, tuple[str, float]]:
+    """{tid: (kind, utime + stime)} of every thread of a process: kind is "main" for the main thread,
+    Zenoh's runtime threads by their name without the number ("rx", "tx", "net", "app", ...), and
+    "py-thread" for the other threads (Python 3.11 does not name them: the daemon's publisher, ...)."""
+    out = {}
+    try:
+        tids = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return out
+    for t in tids:
+        try:
+            with open(f"/proc/{pid}/task/{t}/stat") as f:
+                text = f.read()
+        except OSError:
+            continue
+        comm = text[text.index("(") + 1:text.rindex(")")]
+        fields = text.rsplit(")", 1)[1].split()
+        tid = int(t)
+        if tid == pid:
+            kind = "main"
+        elif comm.startswith("python"):
+            kind = "py-thread"
+        else:
+            kind = comm.rstrip("0123456789").rstrip("-") or comm
+        out[tid] = (kind, (int(fields[11]) + int(fields[12])) / CLK_TCK)
+    return out
+
+
+def rss_kb(pid: int) -> int | None:
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1])
+    except OSError:
+        return None
+    return None
+
+
+def pss_kb(pid: int) -> int | None:
+    """Proportional set size: RSS with each shared page (the interpreter, numpy's and scipy's
+    libraries) divided among the processes sharing it, from /proc/PID/smaps_rollup."""
+    try:
+        with open(f"/proc/{pid}/smaps_rollup") as f:
+            for line in f:
+                if line.startswith("Pss:"):
+                    return int(line.split()[1])
+    except OSError:
+        return None
+    return None
