@@ -303,7 +303,9 @@ def test_recorded_with_can_logger_and_decoded_with_cantools(hub, buses, tmp_path
     logf = tmp_path / "capture.log"
     lg = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "socketcand", "-c", "vcan0",
                            "--bus-kwargs", "host=127.0.0.1", f"port={hub.port}", "tcp_tune=True",
-                           "-f", str(logf)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+                           "-f", str(logf)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                          # can.logger stops on KeyboardInterrupt: SIGINT must not arrive ignored
+                          preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         assert sitl.wait_for(lambda: hub.summary()["clients_now"] >= 1, 10)
         a, b = buses(hub.port), buses(hub.port)

@@ -26,8 +26,11 @@ def _alive(pid):
 
 def test_ctrl_c_stops_the_demo_and_both_processes(tmp_path):
     # A terminal's Ctrl-C sends SIGINT to the whole foreground process group.
+    # SIGINT back to its default in the child: a suite started in the background (nohup ... &)
+    # hands its children SIGINT ignored, and Python then installs no KeyboardInterrupt.
     p = subprocess.Popen([sys.executable, "-m", "sim.demo", "--out", str(tmp_path)], start_new_session=True,
-                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     kids = []
     end = time.monotonic() + 15
     while time.monotonic() < end and len(kids) < 2:
