@@ -20,6 +20,8 @@ import signal
 import statistics
 import sys
 import time
+
+import numpy as np
 from dataclasses import replace
 
 from controller import make_controller
@@ -74,6 +76,21 @@ class Window:
     def values(self) -> list[float]:
         """All values held, in no particular order."""
         return self._a[:self.count].tolist() if self.count < self.n else self._a.tolist()
+
+    def order_stats(self, fractions) -> list[float]:
+        """The values at index int(f n) (clamped) of the sorted window, 0.0 when empty.
+
+        Without making a Python float of every value: sorting 100,000 of them
+        for each summary line left the allocator 1 to 3 MB larger each time
+        the window had grown (seen in the soak as resident memory in steps).
+        """
+        n = min(self.count, self.n)
+        if not n:
+            return [0.0 for _ in fractions]
+        a = np.frombuffer(self._a, dtype=np.float64, count=n)
+        idx = [min(n - 1, int(n * f)) for f in fractions]
+        part = np.partition(a, idx)
+        return [float(part[i]) for i in idx]
 
     def recent(self, k: int) -> list[float]:
         """The last k values, oldest first (one C-level copy: safe to call from another thread)."""
@@ -439,13 +456,12 @@ class Daemon:
         return mavlink.MAV_STATE_ACTIVE
 
     def stats(self) -> dict:
-        lat = sorted(self.lateness.values())
-        n = len(lat)
+        med, p99 = self.lateness.order_stats((0.5, 0.99))
         return {
             "ticks": self.ticks, "overruns": self.overruns, "skipped_ticks": self.skipped_ticks,
             "stale_ticks": self.stale_ticks,
-            "lateness_median_s": lat[n // 2] if n else 0.0,
-            "lateness_p99_s": lat[min(n - 1, int(n * 0.99))] if n else 0.0,
+            "lateness_median_s": med,
+            "lateness_p99_s": p99,
             "lateness_max_s": self.max_lateness_s,
             "samples_accepted": self.validator.accepted,
             "samples_rejected": dict(self.validator.rejected),

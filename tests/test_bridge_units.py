@@ -291,3 +291,24 @@ def test_lateness_window_keeps_the_last_n_in_order_without_growing():
     assert sorted(w.values()) == [7.0, 8.0, 9.0, 10.0, 11.0]
     assert w.recent(4) == [8.0, 9.0, 10.0, 11.0] and w.recent(99) == [7.0, 8.0, 9.0, 10.0, 11.0]
     assert len(w._a) == size
+
+
+def test_lateness_order_stats_match_sorting_and_make_no_float_per_value():
+    import random
+    import tracemalloc
+    from bridge.daemon import Window
+    w = Window(50_000)
+    assert w.order_stats((0.5, 0.99)) == [0.0, 0.0]
+    xs = [random.random() for _ in range(70_000)]
+    for x in xs:
+        w.append(x)
+    held = sorted(xs[-50_000:])
+    n = len(held)
+    assert w.order_stats((0.5, 0.99)) == [held[n // 2], held[int(n * 0.99)]]
+    tracemalloc.start()
+    try:
+        w.order_stats((0.5, 0.99))
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 50_000 * 24, peak          # one float object per value would be 1.2 MB
