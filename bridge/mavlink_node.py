@@ -70,7 +70,9 @@ class MavlinkNode(Transport, ActuatorSink):
                 setup_signing(c, key, lambda name: unsigned_ok, self._refused_unsigned)
             del key
         self._counters = Counters()
-        self._wanted = msg_ids({self.depth_source, *HANDLED})
+        # The depth source is a MAVLink message unless depth comes from another bus ("CAN").
+        depth_msgs = {self.depth_source} if hasattr(mavlink, f"MAVLINK_MSG_ID_{self.depth_source}") else set()
+        self._wanted = msg_ids({*depth_msgs, *HANDLED})
         self._logged_kinds: set[str] = set()
         self.ap_heartbeat_t: float | None = None
         self.last_stamp_ms = -1

@@ -312,3 +312,24 @@ def test_lateness_order_stats_match_sorting_and_make_no_float_per_value():
     finally:
         tracemalloc.stop()
     assert peak < 50_000 * 24, peak          # one float object per value would be 1.2 MB
+
+
+def test_depth_on_can_with_commands_on_mavlink_builds_and_decodes_only_what_it_handles(tmp_path, hub):
+    """The MAVLink node's decode filter: the handled messages, plus the depth message only if depth is on MAVLink."""
+    from bridge.daemon import Daemon
+    from bridge.daemon_config import DaemonConfig
+    from bridge.mavlink_link import mavlink
+    from sim import sitl
+    port, cport = sitl.free_udp_port(), hub.port
+    for source, has_depth in (("CAN", False), ("SCALED_PRESSURE2", True)):
+        cfg = sitl.write_config(tmp_path / f"{source}.toml", mavlink={"endpoint": f"udpout:127.0.0.1:{port}"},
+                                depth={"source": source}, can={"port": cport})
+        d = Daemon(DaemonConfig(cfg))
+        try:
+            w = d.node._wanted
+            assert mavlink.MAVLINK_MSG_ID_HEARTBEAT in w and mavlink.MAVLINK_MSG_ID_PARAM_SET in w
+            assert (mavlink.MAVLINK_MSG_ID_SCALED_PRESSURE2 in w) == has_depth
+            assert mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW not in w
+        finally:
+            for t in d.transports:
+                t.close()
