@@ -73,10 +73,6 @@ class Window:
         self._a[self.count % self.n] = x
         self.count += 1
 
-    def values(self) -> list[float]:
-        """All values held, in no particular order."""
-        return self._a[:self.count].tolist() if self.count < self.n else self._a.tolist()
-
     def order_stats(self, fractions) -> list[float]:
         """The values at index int(f n) (clamped) of the sorted window, 0.0 when empty.
 

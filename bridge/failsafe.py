@@ -78,33 +78,44 @@ class Failsafes:
                heartbeat_age_s: float | None, frozen_s: float | None = None):
         """Advance the state machine one tick; returns the transitions (usually none)."""
         c = self.cfg
-        stale = sample_age_s is None or sample_age_s > c.depth_timeout_s
-        hb_lost = heartbeat_age_s is None or heartbeat_age_s > c.heartbeat_timeout_s
+        seen = None                   # what the details report, built only on a transition
         out = _NONE
-        out = self._step("depth_stale", stale, not stale, now_s, out, sample_age_s, depth_m, heartbeat_age_s, frozen_s)
+        stale = sample_age_s is None or sample_age_s > c.depth_timeout_s
+        e = self._step("depth_stale", stale, not stale, now_s)
+        if e is not None:
+            seen = (sample_age_s, depth_m, heartbeat_age_s, frozen_s)
+            out += (Transition("depth_stale", e, self._detail("depth_stale", *seen)),)
         if depth_m is not None or self.active["depth_over_max"]:
             over = depth_m is not None and depth_m > c.max_depth_m and not stale
             under = depth_m is not None and depth_m < c.max_depth_m - c.max_depth_hysteresis_m
-            out = self._step("depth_over_max", over, under, now_s, out, sample_age_s, depth_m, heartbeat_age_s,
-                             frozen_s)
-        out = self._step("heartbeat_lost", hb_lost, not hb_lost, now_s, out, sample_age_s, depth_m,
-                         heartbeat_age_s, frozen_s)
+            e = self._step("depth_over_max", over, under, now_s)
+            if e is not None:
+                seen = seen or (sample_age_s, depth_m, heartbeat_age_s, frozen_s)
+                out += (Transition("depth_over_max", e, self._detail("depth_over_max", *seen)),)
+        hb_lost = heartbeat_age_s is None or heartbeat_age_s > c.heartbeat_timeout_s
+        e = self._step("heartbeat_lost", hb_lost, not hb_lost, now_s)
+        if e is not None:
+            seen = seen or (sample_age_s, depth_m, heartbeat_age_s, frozen_s)
+            out += (Transition("heartbeat_lost", e, self._detail("heartbeat_lost", *seen)),)
         if c.frozen_timeout_s > 0:
             frozen = frozen_s is not None and frozen_s > c.frozen_timeout_s and not stale
             moving = frozen_s is not None and frozen_s <= c.frozen_timeout_s and not stale
-            out = self._step("depth_frozen", frozen, moving, now_s, out, sample_age_s, depth_m, heartbeat_age_s,
-                             frozen_s)
+            e = self._step("depth_frozen", frozen, moving, now_s)
+            if e is not None:
+                seen = seen or (sample_age_s, depth_m, heartbeat_age_s, frozen_s)
+                out += (Transition("depth_frozen", e, self._detail("depth_frozen", *seen)),)
         if out:
             self._recompute()
         return out
 
-    def _step(self, cause, trigger, clear, now_s, out, *seen):
+    def _step(self, cause: str, trigger: bool, clear: bool, now_s: float) -> bool | None:
+        """One cause's hysteresis: True on entry, False on exit, None when nothing changed."""
         if not self.active[cause]:
             if trigger:
                 self.active[cause] = True
                 self._clear_since[cause] = None
                 self.entries[cause] += 1
-                return out + (Transition(cause, True, self._detail(cause, *seen)),)
+                return True
         elif clear:
             since = self._clear_since[cause]
             if since is None:
@@ -112,10 +123,10 @@ class Failsafes:
             if now_s - since >= self.cfg.recovery_s:
                 self.active[cause] = False
                 self._clear_since[cause] = None
-                return out + (Transition(cause, False, self._detail(cause, *seen)),)
+                return False
         elif self._clear_since[cause] is not None:
             self._clear_since[cause] = None
-        return out
+        return None
 
     def _detail(self, cause, age, depth, hb_age, frozen_s) -> str:
         c = self.cfg

@@ -281,14 +281,14 @@ def test_a_truncated_datagram_does_not_swallow_the_next():
 def test_lateness_window_keeps_the_last_n_in_order_without_growing():
     from bridge.daemon import Window
     w = Window(5)
-    assert w.values() == [] and w.recent(3) == []
+    assert w.recent(3) == [] and w.order_stats((0.5,)) == [0.0]
     for x in range(3):
         w.append(float(x))
-    assert sorted(w.values()) == [0.0, 1.0, 2.0] and w.recent(2) == [1.0, 2.0]
+    assert w.recent(3) == [0.0, 1.0, 2.0] and w.recent(2) == [1.0, 2.0]
     size = len(w._a)
     for x in range(3, 12):
         w.append(float(x))
-    assert sorted(w.values()) == [7.0, 8.0, 9.0, 10.0, 11.0]
+    assert w.order_stats((0.0, 0.5, 0.99)) == [7.0, 9.0, 11.0]
     assert w.recent(4) == [8.0, 9.0, 10.0, 11.0] and w.recent(99) == [7.0, 8.0, 9.0, 10.0, 11.0]
     assert len(w._a) == size
 
