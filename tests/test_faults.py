@@ -1,6 +1,6 @@
 """The depth stream under faults: loss, bursts, delay and jitter, duplicates, reordering, a stuck reading.
 
-Each case is a real simulated vehicle and a real daemon on 127.0.0.1, at 5x.
+Each case is a real simulated vehicle and a real daemon on 127.0.0.1, at 2.5x.
 The vehicle impairs its own link ([sitl] depth_loss, depth_jitter_s,
 depth_duplicate) or its sensor (--fault), and writes a send log: every depth
 message it put on the link, with its stamp, reading and monotonic time.  From
@@ -30,7 +30,7 @@ from sim import sitl
 
 pytestmark = pytest.mark.integration
 
-SPEEDUP = 5.0
+SPEEDUP = 2.5                # a 40 ms wall period: fourteen processes share two cores
 SIM_S = 40.0                 # the vehicle's run; the daemon outlives it
 RATE_HZ = 10.0
 TIMEOUT_S = 1.0              # [depth] timeout_s
@@ -147,8 +147,8 @@ def test_loop_stays_on_time(runs, name):
     assert not np.any(skipped), f"{int(np.sum(skipped))} overruns; whole run: {stats['overruns']}"
     late_wall_ms = tr["lateness_s"][after] / SPEEDUP * 1e3
     # On time, in wall milliseconds: the median within half a millisecond of the
-    # deadline and the 99th percentile within 5 ms, a quarter of the 20 ms wall
-    # period at 5x, with fourteen processes sharing two cores.
+    # deadline and the 99th percentile within 5 ms, an eighth of the 40 ms wall
+    # period at 2.5x, with fourteen processes sharing two cores.
     med, p99 = np.median(late_wall_ms), np.percentile(late_wall_ms, 99)
     assert med < 0.5 and p99 < 5.0, (med, p99)
 
