@@ -6,7 +6,9 @@ The fixes (each measured here, not argued):
   frame's ID is read from its header) nor keeps mavutil's message table;
 * the failsafe state machine allocates nothing on a quiet tick;
 * the lateness window is one preallocated array, not a growing deque;
-* the loop bounds its wait for the GIL (switch interval 0.5 ms, from 5 ms).
+* the loop bounds its wait for the GIL (switch interval 0.5 ms, from 5 ms);
+* the MAVLink sockets are read once per tick, with the kernel's arrival
+  stamps, instead of waking the loop for every datagram.
 
 The earlier code is exported from git (``BEFORE``, the last commit before
 them) into a temporary directory and run with the same Python, the same

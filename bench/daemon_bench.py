@@ -89,16 +89,18 @@ def bench_tick(opts) -> dict:
     return {"rows": rows, "tick_us": tt, "bare_us": tb}
 
 
-def run_loop(rate_hz: float, duration_s: float, tmp: Path, sensor_hz: float = 20.0, code_root: Path | None = None) -> dict:
+def run_loop(rate_hz: float, duration_s: float, tmp: Path, sensor_hz: float = 20.0, code_root: Path | None = None,
+             mavlink: dict | None = None) -> dict:
     """The real daemon against the real SITL vehicle at one control rate, on the wall clock.
 
     ``code_root``: run both programs from another checkout of the project (the
-    before/after comparison runs an earlier commit's code beside this one)."""
+    before/after comparison runs an earlier commit's code beside this one).
+    ``mavlink``: further [mavlink] keys for the daemon (e.g. receive = "on_arrival")."""
     where = {} if code_root is None else {"extra_env": {"PYTHONPATH": str(code_root)}, "cwd": str(code_root)}
     conf = Path(code_root) / "config" if code_root is not None else sitl.CONFIG_DIR   # each version's own schema
     port = sitl.free_udp_port()
     cfg = sitl.write_config(tmp / f"b{rate_hz:g}.toml", base=conf / "bridge.toml",
-                            mavlink={"endpoint": f"udpout:127.0.0.1:{port}"},
+                            mavlink={"endpoint": f"udpout:127.0.0.1:{port}", **(mavlink or {})},
                             setpoint={"source": "fixed", "depth_m": 5.0}, controller={"rate_hz": float(rate_hz)},
                             log={"summary_period_s": 3600.0})
     vcfg = sitl.write_config(tmp / "v.toml", base=conf / "vehicle.toml", sitl={"sensor_rate_hz": sensor_hz})
@@ -123,7 +125,7 @@ def run_loop(rate_hz: float, duration_s: float, tmp: Path, sensor_hz: float = 20
             rss.append((round(time.monotonic() - t0, 1), r, c))
         if time.monotonic() - t0 > duration_s + 30:
             bridge.terminate()
-    cpu_s = ru.ru_utime + ru.ru_stime
+    cpu_total_s = ru.ru_utime + ru.ru_stime
     sitl.stop(vehicle)
     # Steady state: from 3 s in (start-up and imports done) to the last sample.
     steady = [x for x in rss if x[0] >= 3.0]
@@ -139,13 +141,43 @@ def run_loop(rate_hz: float, duration_s: float, tmp: Path, sensor_hz: float = 20
             "skipped_ticks": st["skipped_ticks"], "stale_ticks": st["stale_ticks"],
             "lateness_median_ms": st["lateness_median_s"] * 1e3, "lateness_p99_ms": st["lateness_p99_s"] * 1e3,
             "lateness_max_ms": st["lateness_max_s"] * 1e3, "ticks_with_sample_older_than_sensor_period": old,
-            "cpu_s_total": cpu_s, "cpu_pct_of_core": cpu_pct,
+            "cpu_s_total": cpu_total_s, "cpu_pct_of_core": cpu_pct,
             "rss_kb_first": steady[0][1] if steady else None, "rss_kb_last": steady[-1][1] if steady else None,
             "rss_samples": rss}
 
 
+def bare_sleep_loop(rate_hz: float, duration_s: float) -> dict:
+    """The machine's floor: a Python loop that only sleeps to each deadline, no I/O, no work.
+
+    Its overruns are what the scheduler and the hypervisor alone cause; the
+    daemon cannot do better than this on the same machine in the same run."""
+    T = 1.0 / rate_hz
+    t0 = time.monotonic()
+    k = overruns = 0
+    late = []
+    while k * T < duration_s:
+        deadline = t0 + k * T
+        w = deadline - time.monotonic()
+        if w > 0:
+            time.sleep(w)
+        lt = time.monotonic() - deadline
+        if lt > T:
+            overruns += 1
+            k += int(lt // T)
+            lt -= int(lt // T) * T
+        late.append(lt)
+        k += 1
+    return {"ticks": len(late), "overruns": overruns, "lateness_median_ms": _pct(late, 0.5) * 1e3,
+            "lateness_p99_ms": _pct(late, 0.99) * 1e3, "lateness_max_ms": max(late) * 1e3}
+
+
 def bench_loop(opts) -> dict:
-    """Loop timing at 10, 50, 100 and 400 Hz; CPU per simulated second; resident memory over the run."""
+    """Loop timing at 10, 50, 100 and 400 Hz; CPU per simulated second; resident memory over the run.
+
+    10 Hz runs twice, reading the sockets once per tick (the default) and
+    waking for every datagram ([mavlink] receive = "on_arrival"): the CPU
+    ratio of the two, in one run, is what reading per tick saves.  400 Hz is
+    judged beside a bare sleep loop at the same rate, the machine's floor."""
     tmp = Path(tempfile.mkdtemp(prefix="bench-loop-"))
     plan = [(10, 30), (50, 30), (100, 30), (400, 60)] if not opts.quick else [(10, 5), (100, 5), (400, 5)]
     runs = []
@@ -164,4 +196,19 @@ def bench_loop(opts) -> dict:
             (f"{rate} Hz RSS from 3 s / at the end", f"{r['rss_kb_first']} / {r['rss_kb_last']}", "kB",
              "sampled every 1 s"),
         ]
+        if rate == 10:
+            a = run_loop(rate, dur, tmp, mavlink={"receive": "on_arrival"})
+            a["receive"] = "on_arrival"
+            runs.append(a)
+            rows += [(f"{rate} Hz CPU, waking for every datagram (receive = on_arrival)",
+                      round(a["cpu_pct_of_core"], 2), "% of a core",
+                      f"per tick / on arrival = {r['cpu_pct_of_core'] / a['cpu_pct_of_core']:.2f}; "
+                      f"lateness p99 {a['lateness_p99_ms']:.3f} ms; sample older than 50 ms: "
+                      f"{a['ticks_with_sample_older_than_sensor_period']}")]
+        if rate == 400:
+            b = bare_sleep_loop(rate, dur)
+            rows += [(f"{rate} Hz bare sleep loop (the machine's floor): overruns; p99 / max",
+                      f"{b['overruns']}; {b['lateness_p99_ms']:.3f} / {b['lateness_max_ms']:.2f}", "ms",
+                      f"{b['ticks']} ticks, no I/O; the daemon beside it: {r['overruns']} overruns")]
+            runs.append({"rate_hz": rate, "bare_sleep_loop": b})
     return {"rows": rows, "runs": runs}

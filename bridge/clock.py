@@ -23,6 +23,10 @@ class Clock:
         """time.monotonic() at mission time t_s (CLOCK_MONOTONIC is shared by every process)."""
         return self._t0 + t_s / self.speedup
 
+    def from_monotonic(self, mono_s: float) -> float:
+        """Mission time at time.monotonic() = mono_s."""
+        return (mono_s - self._t0) * self.speedup
+
     def wall_until(self, t_s: float) -> float:
         """Wall seconds from now until mission time t_s (negative if past)."""
         return t_s / self.speedup - (time.monotonic() - self._t0)

@@ -55,6 +55,7 @@ TRACE_COLUMNS = ("t_s", "setpoint_m", "depth_m", "heave_m_s", "tank_kg", "u_c_n"
                  "samples_accepted", "sample_rx_mono_s", "start_mono_s", "tx_mono_s")
 FAILSAFE_CODES = {None: 0, "warn": 1, "neutral": 2, "surface": 3}
 GIL_SWITCH_S = 0.0005
+DEFER_MAX_S = 0.1          # input read at each tick is still read this often between slow ticks
 
 
 class Window:
@@ -120,7 +121,7 @@ class Daemon:
         self.node = None
         if cfg["mavlink"]["endpoint"]:
             self.node = MavlinkNode(cfg, self.validator, self.clock.now, lockstep=lockstep,
-                                    heartbeat_stamp=self.hb_clock.now)
+                                    heartbeat_stamp=self.hb_clock.now, from_monotonic=self.clock.from_monotonic)
             self.node.on_param_list = self.param_list
             self.node.on_param_set = self.param_set
             self.node.on_setpoint = self.external_setpoint
@@ -140,8 +141,12 @@ class Daemon:
             raise ConfigError(f"{cfg.path}: [outputs] actuators = {want!r} but no {want} transport is configured")
         self.actuators = by_name[want]
         self._fd_handlers = {}
+        self._fd_owners = []
         for t in self.transports:
-            self._fd_handlers.update(t.fds())
+            h = t.fds()
+            if h:
+                self._fd_handlers.update(h)
+                self._fd_owners.append(t)
         self.running = False
         self.stop_reason = ""
         # Loop statistics.
@@ -230,10 +235,19 @@ class Daemon:
                 log.error("%s: event not delivered: %r", t.name, e)
 
     def poll(self, max_wait_s: float) -> None:
-        """Wait for input on any transport until max_wait_s (wall) has passed, and handle it."""
+        """Wait for input on any transport until max_wait_s (wall) has passed, and handle it.
+
+        When no transport needs waking for its input (they read it at each tick),
+        this sleeps; at rates under 1/DEFER_MAX_S it still reads every DEFER_MAX_S,
+        so a ground station's request waits no longer than that."""
         fds = self._fd_handlers
-        if not fds:
-            time.sleep(max(0.0, max_wait_s))
+        if not fds or not any(t.wake_on_input for t in self._fd_owners):
+            if max_wait_s > DEFER_MAX_S and fds:
+                time.sleep(DEFER_MAX_S)
+                for h in fds.values():
+                    h()
+            else:
+                time.sleep(max(0.0, max_wait_s))
             return
         try:
             ready, _, _ = select.select(list(fds), [], [], max(0.0, max_wait_s))

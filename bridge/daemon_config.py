@@ -21,6 +21,9 @@ MAVLINK = Section("mavlink", (
     Key("signing_key_file", str, "", doc="MAVLink 2 signing key (64 hex digits or a passphrase), mode 600 (\"\": off)"),
     Key("accept_unsigned_telemetry", bool, True,
         doc="with a key: still accept unsigned telemetry (heartbeats, depth); commands must always be signed"),
+    Key("receive", str, "per_tick", choices=("per_tick", "on_arrival"),
+        doc="per_tick: read the UDP sockets once at each tick, arrival times from the kernel "
+            "(one wake-up per tick); on_arrival: wake for every datagram (serial and TCP links always do)"),
 ))
 
 DEPTH = Section("depth", (

@@ -13,6 +13,12 @@ import errno
 import math
 import os
 import socket
+import struct
+
+try:
+    import fcntl
+except ImportError:          # not on Windows: no kernel receive stamps there
+    fcntl = None
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
@@ -275,6 +281,33 @@ def recv_datagram(conn, wanted: frozenset[int] | None = None, post: bool = True)
 def msg_ids(names) -> frozenset[int]:
     """MAVLink message IDs of message names in this dialect."""
     return frozenset(getattr(mavlink, f"MAVLINK_MSG_ID_{n}") for n in names)
+
+
+# Linux <asm-generic/sockios.h>: the kernel's receive time (CLOCK_REALTIME, struct
+# timespec) of the last datagram read from a socket.  The first call turns the stamping
+# on for that socket and fails with ENOENT, since nothing read so far was stamped.
+SIOCGSTAMPNS = 0x8907
+_TIMESPEC = struct.Struct("@ll")
+
+
+def enable_rx_stamps(sock) -> bool:
+    """Turn on the kernel's receive time stamps for a UDP socket; False where there are none."""
+    if fcntl is None:
+        return False
+    try:
+        fcntl.ioctl(sock.fileno(), SIOCGSTAMPNS, bytes(_TIMESPEC.size))
+    except OSError as e:
+        return e.errno == errno.ENOENT
+    return True
+
+
+def last_rx_realtime_s(sock) -> float | None:
+    """When the kernel received the datagram last read from sock (CLOCK_REALTIME, s), or None."""
+    try:
+        sec, ns = _TIMESPEC.unpack(fcntl.ioctl(sock.fileno(), SIOCGSTAMPNS, bytes(_TIMESPEC.size)))
+    except OSError:
+        return None
+    return sec + ns * 1e-9
 
 
 def link_fd(conn) -> int | None:

@@ -4,9 +4,15 @@ Depth source and actuator sink for the loop, plus what a companion
 component owes the rest of the system: a 1 Hz HEARTBEAT, the PARAM
 protocol, STATUSTEXT, and a COMMAND_ACK for every command addressed to it.
 
-Single-threaded: the loop calls ``poll()`` while it waits for its next
-deadline; nothing here blocks for longer than the time it is given.
-A bad packet is counted and logged once per kind, never raised.
+Single-threaded, in the loop thread.  With ``[mavlink] receive = "per_tick"``
+(the default, on UDP) the loop does not wake for input: each tick reads
+what the sockets hold (``service``), and every datagram's arrival time is
+the kernel's receive stamp, so a sample's age is what it would have been had
+the loop woken for it.  With "on_arrival" (and always on serial and TCP
+links, and in lockstep) the loop wakes for every datagram (``fds``).  A
+flood that fills a tick's share (DRAIN_MAX per link) switches to waking on
+arrival until the backlog is gone.  Nothing here blocks.  A bad packet is
+counted and logged once per kind, never raised.
 """
 from __future__ import annotations
 
@@ -18,9 +24,10 @@ from collections import deque
 from .config import ConfigError
 from .depth import DepthValidator
 from .transports import ActuatorSink, Transport
-from .mavlink_link import (RC_IGNORE, msg_ids, SigningKeyError, is_datagram, recv_datagram, ballast_to_relays, load_signing_key, setup_signing, ballast_to_servo_us, connect, link_fd, mavlink,
-                           override_channels, pressure_to_depth_m, pwm_pct_to_us, relative_alt_to_depth_m,
-                           vfr_alt_to_depth_m)
+from .mavlink_link import (RC_IGNORE, SigningKeyError, ballast_to_relays, ballast_to_servo_us, connect,
+                           enable_rx_stamps, is_datagram, last_rx_realtime_s, link_fd, load_signing_key, mavlink,
+                           msg_ids, override_channels, pressure_to_depth_m, pwm_pct_to_us, recv_datagram,
+                           relative_alt_to_depth_m, setup_signing, vfr_alt_to_depth_m)
 
 log = logging.getLogger("depth-bridge")
 
@@ -40,7 +47,10 @@ class Counters(dict):
 class MavlinkNode(Transport, ActuatorSink):
     name = "mavlink"
 
-    def __init__(self, cfg, validator: DepthValidator, stamp, *, lockstep: bool = False, heartbeat_stamp=None):
+    def __init__(self, cfg, validator: DepthValidator, stamp, *, lockstep: bool = False, heartbeat_stamp=None,
+                 from_monotonic=None):
+        """``stamp()``: the daemon's clock now; ``from_monotonic(t)``: a time.monotonic() on
+        it (without it, arrival times are ``stamp()`` at reading, never the kernel's)."""
         m = cfg["mavlink"]
         self.cfg = cfg
         self.sysid, self.compid = m["system_id"], m["component_id"]
@@ -58,6 +68,18 @@ class MavlinkNode(Transport, ActuatorSink):
         if m["gcs_endpoint"]:
             self.links.append(connect(m["gcs_endpoint"], self.sysid, self.compid))
         self._fds = {link_fd(c): c for c in self.links}
+        # Arrival times from the kernel, on UDP links in clocked runs (lockstep uses the
+        # vehicle's own stamps).  Receiving once per tick needs them on every link.
+        self._from_mono = None if lockstep else from_monotonic
+        self._kstamp = {c: self._from_mono is not None and is_datagram(c) and enable_rx_stamps(c.port)
+                        for c in self.links}
+        self.per_tick = m["receive"] == "per_tick" and not lockstep and all(self._kstamp.values())
+        if m["receive"] == "per_tick" and not lockstep and not self.per_tick:
+            log.info("[mavlink] receive = per_tick needs UDP links with kernel receive stamps: "
+                     "waking for every message instead")
+        self._backlog = False
+        self._rx_t = 0.0                        # arrival of the datagram being handled, daemon clock
+        self._rt_to_mono = 0.0                  # CLOCK_REALTIME - CLOCK_MONOTONIC, taken per pass
         self.signing = bool(m["signing_key_file"])
         if self.signing:
             try:
@@ -119,9 +141,36 @@ class MavlinkNode(Transport, ActuatorSink):
     def fds(self):
         return {fd: (lambda c=conn: self._drain(c)) for fd, conn in self._fds.items()}
 
-    def _drain(self, conn) -> None:
-        """Handle what this link has received, bounded per pass so a flood cannot hold a tick."""
+    @property
+    def wake_on_input(self) -> bool:
+        """Should the loop wake for this node's sockets between ticks?"""
+        return not self.per_tick or self._backlog
+
+    def service(self, t_s: float) -> None:
+        if self.per_tick:
+            backlog = False
+            for c in self.links:
+                backlog |= self._drain(c)
+            self._backlog = backlog
+
+    def _arrival(self, conn) -> float:
+        """The daemon-clock arrival time of the datagram just read from conn."""
+        now = self.stamp()
+        if self._kstamp[conn]:
+            rt = last_rx_realtime_s(conn.port)
+            if rt is not None:
+                t = self._from_mono(rt - self._rt_to_mono)
+                # A stamp from the future, or from before the clock stepped, is not believed.
+                if now - 60.0 < t <= now:
+                    return t
+        return now
+
+    def _drain(self, conn) -> bool:
+        """Handle what this link has received, bounded per pass so a flood cannot hold a
+        tick; True if the bound was reached (more may be waiting)."""
         datagrams = is_datagram(conn)
+        if self._kstamp[conn]:
+            self._rt_to_mono = time.time() - time.monotonic()
         handled = 0
         while handled < DRAIN_MAX:
             try:
@@ -130,6 +179,8 @@ class MavlinkNode(Transport, ActuatorSink):
                     if got is None:
                         break
                     msgs, dropped, skipped = got
+                    if not skipped:
+                        self._rx_t = self._arrival(conn)
                     if dropped:
                         self._bad("truncated", f"{dropped} bytes of an unfinished frame")
                     if skipped:
@@ -142,6 +193,7 @@ class MavlinkNode(Transport, ActuatorSink):
                     msg = conn.recv_msg()
                     if msg is None:
                         break
+                    self._rx_t = self.stamp()
                     msgs = [msg]
             except Exception as e:          # pymavlink raises on some malformed input
                 if "signature" in str(e).lower():
@@ -158,6 +210,7 @@ class MavlinkNode(Transport, ActuatorSink):
                     self._dispatch(conn, msg)
                 except Exception as e:      # a handler bug must not take the loop down
                     self._bad("handler_error", f"{msg.get_type()}: {e!r}")
+        return handled >= DRAIN_MAX
 
     def _dispatch(self, conn, msg) -> None:
         mtype = msg.get_type()
@@ -175,7 +228,8 @@ class MavlinkNode(Transport, ActuatorSink):
             if (src_sys, src_comp) == (self.ap_sys, self.ap_comp):
                 if self.ap_heartbeat_t is None:
                     log.info("autopilot %d/%d heartbeat seen (type %d)", src_sys, src_comp, msg.type)
-                self.ap_heartbeat_t = self.vehicle_heard_t = self.heartbeat_stamp()
+                self.ap_heartbeat_t = self.vehicle_heard_t = (self.heartbeat_stamp() if self.lockstep
+                                                              else self._rx_t)
         elif mtype == "COMMAND_ACK":
             if (src_sys, src_comp) == (self.ap_sys, self.ap_comp):
                 self._ack(msg)
@@ -208,7 +262,7 @@ class MavlinkNode(Transport, ActuatorSink):
                 return
             t = stamp_ms / 1000.0
         else:
-            t = self.stamp()
+            t = self._rx_t
         reason = self.validator.offer(t, z, stamp_ms)
         if reason is None:
             self.last_stamp_ms = stamp_ms

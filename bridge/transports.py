@@ -12,7 +12,9 @@ A transport may play several roles (the MAVLink node is all three).  Its
 inputs are either file descriptors the loop select()s on between ticks
 (``fds``), or its own receive thread started by ``start`` (python-can's
 socketcand client and Zenoh deliver that way); in both cases the loop
-thread never waits on it beyond its deadline.
+thread never waits on it beyond its deadline.  A transport that reads its
+fds itself at the start of each tick (in ``service``) says so with
+``wake_on_input = False``, and the loop then sleeps to its deadline.
 """
 from __future__ import annotations
 
@@ -40,6 +42,7 @@ class Transport(ABC):
 
     name = "transport"
     vehicle_heard_t: float | None = None    # last time the vehicle itself was heard (liveness)
+    wake_on_input = True                    # False: the loop need not wake for its fds between ticks
 
     def fds(self) -> dict[int, Callable[[], None]]:
         """File descriptors to wait on, each with the handler that drains it."""

@@ -1,0 +1,30 @@
+"""The benchmark code itself runs and reports what it claims (figures are make bench's, not asserted here).
+
+A benchmark that only runs under make bench rots unnoticed: this runs the
+loop section's own functions, briefly, and checks the shape and sense of
+what they return, not how fast anything was.
+"""
+import math
+import types
+
+import pytest
+
+from bench.daemon_bench import bare_sleep_loop, bench_tick, run_loop
+
+pytestmark = pytest.mark.integration
+
+
+def test_run_loop_reports_ticks_cpu_and_memory(tmp_path):
+    r = run_loop(10, 5, tmp_path, mavlink={"receive": "per_tick"})
+    assert 45 <= r["ticks"] + r["skipped_ticks"] <= 52, r["ticks"]
+    assert math.isfinite(r["cpu_pct_of_core"]) and 0 < r["cpu_pct_of_core"] < 100
+    assert r["cpu_s_total"] > 0 and r["rss_kb_first"] > 10_000 and r["rss_kb_last"] > 10_000
+    assert r["stale_ticks"] < r["ticks"]            # it flew on samples
+
+
+def test_the_bare_loop_and_the_tick_bench_measure_something():
+    b = bare_sleep_loop(100, 0.5)
+    assert 40 <= b["ticks"] + b["overruns"] <= 51 and 0 <= b["lateness_median_ms"] <= b["lateness_max_ms"]
+    r = bench_tick(types.SimpleNamespace(quick=True))
+    assert len(r["tick_us"]) == 60 and all(t > 0 for t in r["tick_us"])
+    assert {row[0] for row in r["rows"]} >= {"daemon tick median", "daemon tick / bare"}

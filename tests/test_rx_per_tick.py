@@ -1,0 +1,157 @@
+"""Reading the MAVLink sockets once per tick, with the kernel's arrival times.
+
+With ``[mavlink] receive = "per_tick"`` the loop no longer wakes for every
+datagram; a sample's arrival time comes from the kernel (SIOCGSTAMPNS), so
+its age is the same as if the loop had woken for it.  What must hold:
+
+* the kernel stamp is when the datagram arrived, not when it was read;
+* a sample read late carries its arrival time, on the daemon's clock;
+* a flood larger than a tick's share switches the node to waking on arrival
+  until the backlog is gone, and nothing is lost;
+* the real daemon's loop thread wakes about once per tick, where on_arrival
+  wakes for every datagram (counted by the kernel: voluntary context switches).
+"""
+import socket
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from bridge.clock import Clock
+from bridge.daemon_config import DaemonConfig
+from bridge.depth import DepthValidator
+from bridge.mavlink_link import connect, depth_to_pressure_hpa, enable_rx_stamps, last_rx_realtime_s
+from bridge.mavlink_node import DRAIN_MAX, MavlinkNode
+from sim import sitl
+
+linux_only = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="SIOCGSTAMPNS is Linux's")
+
+
+@linux_only
+def test_the_kernel_stamp_is_the_arrival_not_the_read():
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        rx.bind(("127.0.0.1", 0))
+        assert enable_rx_stamps(rx)
+        t_sent = time.time()
+        tx.sendto(b"x", rx.getsockname())
+        time.sleep(0.08)
+        assert rx.recv(16) == b"x"
+        t_read = time.time()
+        stamp = last_rx_realtime_s(rx)
+        assert stamp is not None
+        assert t_sent - 0.001 <= stamp <= t_sent + 0.02, (stamp - t_sent)
+        assert t_read - stamp >= 0.06
+    finally:
+        rx.close()
+        tx.close()
+
+
+@pytest.fixture
+def node(tmp_path):
+    port = sitl.free_udp_port()
+    cfg = DaemonConfig(sitl.write_config(tmp_path / "b.toml", mavlink={"endpoint": f"udpin:127.0.0.1:{port}"}))
+    clock = Clock()
+    validator = DepthValidator(-1.0, 300.0, 3.0, 1.0)
+    n = MavlinkNode(cfg, validator, clock.now, from_monotonic=clock.from_monotonic)
+    ap = connect(f"udpout:127.0.0.1:{port}", 1, 1)
+    yield n, validator, clock, ap
+    ap.close()
+    n.close()
+
+
+def send_depth(ap, depth_m, stamp_ms):
+    ap.mav.scaled_pressure2_send(stamp_ms, depth_to_pressure_hpa(depth_m, 1013.25, 1025.0, 9.81), 0.0, 1500)
+
+
+@linux_only
+def test_a_sample_read_at_the_tick_carries_its_arrival_time(node):
+    n, validator, clock, ap = node
+    assert n.per_tick and not n.wake_on_input
+    t_sent = clock.now()
+    send_depth(ap, 5.0, 1000)
+    time.sleep(0.08)                        # the loop sleeps to its deadline meanwhile
+    n.service(clock.now())
+    t_read = clock.now()
+    s = validator.latest
+    assert s is not None and s.depth_m == pytest.approx(5.0, abs=1e-3)
+    assert t_sent - 0.001 <= s.t_s <= t_sent + 0.02, (s.t_s - t_sent)
+    assert t_read - s.t_s >= 0.06          # read-time stamping would have made it ~0 old
+    # The autopilot's heartbeat is stamped the same way (vehicle liveness).
+    t_hb = clock.now()
+    ap.mav.heartbeat_send(12, 3, 0, 0, 4)
+    time.sleep(0.05)
+    n.service(clock.now())
+    assert t_hb - 0.001 <= n.vehicle_heard_t <= t_hb + 0.02
+
+
+@linux_only
+def test_a_flood_turns_on_waking_until_the_backlog_is_gone(node):
+    n, validator, clock, ap = node
+    n.ap.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8 << 20)
+    for i in range(DRAIN_MAX + 40):
+        send_depth(ap, 5.0, 1000 + i)
+    time.sleep(0.05)
+    n.service(clock.now())
+    assert n.counters()["rx"] == DRAIN_MAX and n.wake_on_input       # a tick's share, then wake for the rest
+    for h in n.fds().values():
+        h()
+    n.service(clock.now())
+    assert n.counters()["rx"] == DRAIN_MAX + 40 and not n.wake_on_input
+    assert validator.accepted + sum(validator.rejected.values()) == DRAIN_MAX + 40
+
+
+def test_lockstep_and_on_arrival_wake_for_every_datagram(tmp_path):
+    port = sitl.free_udp_port()
+    validator = DepthValidator(-1.0, 300.0, 3.0, 1.0)
+    clock = Clock()
+    for receive, lockstep in (("on_arrival", False), ("per_tick", True)):
+        cfg = DaemonConfig(sitl.write_config(tmp_path / f"{receive}.toml",
+                                             mavlink={"endpoint": f"udpin:127.0.0.1:{port}", "receive": receive}))
+        n = MavlinkNode(cfg, validator, clock.now, from_monotonic=clock.from_monotonic, lockstep=lockstep)
+        try:
+            assert not n.per_tick and n.wake_on_input, (receive, lockstep)
+        finally:
+            n.close()
+
+
+def main_thread_wakeups(pid: int) -> int:
+    """Voluntary context switches of a process's main thread: how often it slept and woke."""
+    for line in Path(f"/proc/{pid}/task/{pid}/status").read_text().splitlines():
+        if line.startswith("voluntary_ctxt_switches:"):
+            return int(line.split()[1])
+    raise AssertionError("no voluntary_ctxt_switches in /proc")
+
+
+@linux_only
+@pytest.mark.integration
+def test_the_loop_wakes_once_per_tick_not_per_datagram(tmp_path):
+    """At 10 Hz against a 20 Hz sensor (about 60 datagrams a second), counted over 4 s."""
+    rate_hz, window_s = 10.0, 4.0
+    woke = {}
+    for receive in ("per_tick", "on_arrival"):
+        port = sitl.free_udp_port()
+        vcfg = sitl.write_config(tmp_path / "v.toml", base=sitl.CONFIG_DIR / "vehicle.toml",
+                                 sitl={"sensor_rate_hz": 20.0})
+        bcfg = sitl.write_config(tmp_path / f"{receive}.toml",
+                                 mavlink={"endpoint": f"udpout:127.0.0.1:{port}", "receive": receive},
+                                 setpoint={"source": "fixed", "depth_m": 5.0}, controller={"rate_hz": rate_hz},
+                                 log={"summary_period_s": 3600.0})
+        vehicle = sitl.start(["-m", "sim.cli", "vehicle", "--config", str(vcfg), "--endpoint",
+                              f"udpin:127.0.0.1:{port}", "--initial-depth", "5"], log_path=tmp_path / "v.log")
+        bridge = sitl.start(["-m", "bridge.cli", "run", "--config", str(bcfg), "--duration", "30",
+                             "--stats", str(tmp_path / f"{receive}.json")], log_path=tmp_path / f"{receive}.log")
+        try:
+            time.sleep(3.0)                  # imports, design, the vehicle's first samples
+            assert bridge.poll() is None, (tmp_path / f"{receive}.log").read_text()[-2000:]
+            a = main_thread_wakeups(bridge.pid)
+            time.sleep(window_s)
+            woke[receive] = (main_thread_wakeups(bridge.pid) - a) / window_s
+        finally:
+            sitl.stop(bridge)
+            sitl.stop(vehicle)
+    # One sleep per tick, plus the odd wait for the GIL or a log write.
+    assert woke["per_tick"] <= 1.5 * rate_hz, woke
+    assert woke["on_arrival"] >= 3 * rate_hz, woke
