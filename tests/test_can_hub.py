@@ -128,12 +128,15 @@ def test_many_clients_join_while_frames_flow(hub, buses):
             time.sleep(0.005)
         for w in workers:
             w.join(10)
+        assert errors == [] and len(joined) == 32
+        # The newcomers receive, while the frames still flow (the last one joined
+        # only just now: stopping the flood first could leave it fewer than ten).
+        got = len(recv_all(joined[-1], 10))
     finally:
         stop.set()
         th.join(2)
-    assert errors == [] and len(joined) == 32
     assert hub.summary()["frames_in"] > 1000                 # the bus really was busy
-    assert len(recv_all(joined[-1], 10)) == 10               # and the newcomers receive
+    assert got == 10
 
 
 def test_rawmode_ok_never_shares_a_read_with_a_frame():

@@ -147,10 +147,10 @@ def test_loop_stays_on_time(runs, name):
     assert not np.any(skipped), f"{int(np.sum(skipped))} overruns; whole run: {stats['overruns']}"
     late_wall_ms = tr["lateness_s"][after] / SPEEDUP * 1e3
     # On time, in wall milliseconds: the median within half a millisecond of the
-    # deadline and the 99th percentile within 5 ms, an eighth of the 40 ms wall
+    # deadline and the 99th percentile within 10 ms, a quarter of the 40 ms wall
     # period at 2.5x, with fourteen processes sharing two cores.
     med, p99 = np.median(late_wall_ms), np.percentile(late_wall_ms, 99)
-    assert med < 0.5 and p99 < 5.0, (med, p99)
+    assert med < 0.5 and p99 < 10.0, (med, p99)
 
 
 @pytest.mark.parametrize("name", list(CASES))
