@@ -65,6 +65,17 @@ damping_n_s_m = D > 0
     (beta = 5: phase margin 5-14 degrees with Table 1's PI) gets the margin
     of a beta + D one.
 
+damping_schedule = "match" (with feedforward = "adaptive")
+    Gain scheduling on the identified vehicle: D = M_hat beta_m / M_m -
+    beta_hat, at least damping_n_s_m and at most MATCH_MAX x beta_m, set
+    each time an identification window closes.  The vehicle plus D then has
+    the design model's M/beta, so the PI (designed for it) gets back about
+    the design's phase margin: 42 degrees at Table 1, 38-47 over masses of
+    50-100 kg, where beta = 5 alone leaves 5-14.  A vehicle more damped
+    than the model gets nothing added (D never goes negative: no damping is
+    taken away).  Cost: D acts on w_hat, so a noisy sensor's noise reaches
+    the thrusters times D.
+
 The step is plain floats and allocates only its result (~3-5 us).
 """
 from __future__ import annotations
@@ -77,6 +88,8 @@ from .estimator import DepthKalman
 from .identify import HeaveIdentifier
 from .quantise import quantise_pwm
 from .quantise_memory import BallastQuantiser, SigmaDeltaPWM
+
+MATCH_MAX = 3.0          # damping_schedule = "match" adds at most this many times the model's beta
 
 
 def _dc_states(coef: tuple[float, ...], x: float) -> list[float]:
@@ -127,6 +140,7 @@ class AugmentedController(ComplementaryController):
                                                   old.cmd, old.age, old.force_n)
             self._pwm.e = max(-self._pwm.half_step_n, min(self._pwm.half_step_n, old_pwm.e))
         self._damp = p.damping_n_s_m
+        self._match = p.damping_schedule == "match"
         est = getattr(self, "_est", None)
         self._est = DepthKalman(p.rate_hz, p.estimator_noise_m, p.estimator_jerk_m_s3)
         if est is not None:
@@ -159,6 +173,10 @@ class AugmentedController(ComplementaryController):
         t_cap = self.params.model_mass_kg / self.params.model_damping_n_s_m
         self._ff_m, self._ff_b = m, b
         self._set_reference(m, b) if m / b <= t_cap else self._set_reference(t_cap * b, b)
+        if self._match:
+            p = self.params
+            want = m * p.model_damping_n_s_m / p.model_mass_kg - b
+            self._damp = min(max(p.damping_n_s_m, want), MATCH_MAX * p.model_damping_n_s_m)
 
     def _set_reference(self, mass_kg: float, damping_n_s_m: float) -> None:
         """Exact (zero-order hold) discretisation of 1/((T1 s + 1)(T2 s + 1)), T1 = M/beta, in floats.
@@ -223,6 +241,7 @@ class AugmentedController(ComplementaryController):
             "model_mass_kg": self._ff_m,
             "model_damping_n_s_m": self._ff_b,
             "model_offset_n": self._idf.offset_n,
+            "damping_n_s_m": self._damp,
             "pwm_quantiser": self.params.pwm_quantiser,
             "ballast_quantiser": self.params.ballast_quantiser,
             "tank_design": self.params.tank_design,

@@ -21,6 +21,7 @@ PWM_QUANTISERS = ("nearest", "sigma-delta")
 BALLAST_QUANTISERS = ("nearest", "sigma-delta")
 TANK_DESIGNS = ("leaky", "integrating")
 FEEDFORWARDS = ("none", "model", "adaptive")
+DAMPING_SCHEDULES = ("fixed", "match")
 
 
 @dataclass(frozen=True)
@@ -100,6 +101,10 @@ class ControllerParams:
     * ``damping_n_s_m`` > 0: adds D (z_r' - w_hat) to the force command, w_hat
       from the depth-only Kalman filter (controller/estimator.py): damping for
       vehicles whose own beta leaves the PI loop with little phase margin.
+      ``damping_schedule = "match"`` (with ``feedforward = "adaptive"``)
+      schedules it from the identified vehicle: D = M_hat beta_m / M_m -
+      beta_hat (at least ``damping_n_s_m``), which gives the vehicle the
+      design model's time constant M/beta and so the PI its designed margin.
     * ``ardusub_*``: gains and limits of the ArduSub-style baseline (ArduSub
       4.x defaults, see controller/ardusub.py); ``estimator_*``: the Kalman
       filter that gives it velocity and acceleration from depth alone.
@@ -134,6 +139,7 @@ class ControllerParams:
     model_damping_n_s_m: float = 15.8
     ff_filter_s: float = 1.0
     damping_n_s_m: float = 0.0            # extra damping: D (z_r' - w_hat) added to the force command
+    damping_schedule: str = "fixed"       # "match": D from the identified M and beta (gain scheduling)
     # ArduSub ALT_HOLD defaults (Sub 4.x, AC_PosControl); SI here, cm inside the law.
     ardusub_pos_p: float = 3.0            # PSC_POSZ_P, 1/s
     ardusub_accel_max_m_s2: float = 1.0   # PILOT_ACCEL_Z 100 cm/s^2
@@ -168,7 +174,8 @@ class ControllerParams:
         return (self.law == "complementary" and self.allocation in ("complementary", "thrusters-only")
                 and self.pwm_quantiser == "nearest" and self.ballast_quantiser == "nearest"
                 and self.ballast_min_on_s == 0.0 and self.ballast_min_off_s == 0.0
-                and self.tank_design == "leaky" and self.feedforward == "none" and self.damping_n_s_m == 0.0)
+                and self.tank_design == "leaky" and self.feedforward == "none" and self.damping_n_s_m == 0.0
+                and self.damping_schedule == "fixed")
 
     @property
     def effective_force_limit_n(self) -> float:
@@ -204,13 +211,16 @@ def check_options(p: ControllerParams) -> None:
     """Refuse an unknown choice or an impossible value of the options beyond the paper."""
     for name, allowed in (("allocation", ALLOCATIONS), ("law", LAWS), ("pwm_quantiser", PWM_QUANTISERS),
                           ("ballast_quantiser", BALLAST_QUANTISERS), ("tank_design", TANK_DESIGNS),
-                          ("feedforward", FEEDFORWARDS)):
+                          ("feedforward", FEEDFORWARDS), ("damping_schedule", DAMPING_SCHEDULES)):
         v = getattr(p, name)
         if v not in allowed:
             raise ValueError(f"{name} {v!r} is not one of {allowed}")
     for name in ("pwm_sd_leak_s", "ballast_min_on_s", "ballast_min_off_s", "ff_filter_s", "damping_n_s_m"):
         if not getattr(p, name) >= 0.0:
             raise ValueError(f"{name} = {getattr(p, name)!r} must be >= 0")
+    if p.damping_schedule == "match" and p.feedforward != "adaptive":
+        raise ValueError("damping_schedule = 'match' schedules from the identified vehicle: "
+                         "it needs feedforward = 'adaptive'")
     if not p.tank_min_kg <= p.tank_initial_kg <= p.tank_max_kg or not p.tank_min_kg < p.tank_max_kg:
         raise ValueError(f"tank limits: need tank_min_kg ({p.tank_min_kg}) <= tank_initial_kg "
                          f"({p.tank_initial_kg}) <= tank_max_kg ({p.tank_max_kg}), min < max")

@@ -72,8 +72,9 @@ M_INERTIAL_KG = 31.0
 SD = dict(pwm_quantiser="sigma-delta", pwm_sd_leak_s=3.0, ballast_quantiser="sigma-delta")
 DWELL_LEAKY = dict(ballast_min_on_s=2.0, ballast_min_off_s=2.0)
 
-CONTROLLERS: dict[str, tuple[str, dict, bool]] = {
-    # name: (description, [controller] keys, tank-matched)
+CONTROLLERS: dict[str, tuple[str, dict, bool | dict]] = {
+    # name: (description, [controller] keys, tank-matched: False, True (DWELL_LEAKY on a leaky
+    # tank), or the keys a leaky tank gets instead of DWELL_LEAKY)
     "paper": ("the paper's controller (Table 1, eqs. 31-32)", {}, False),
     "thrusters-only": ("the paper's comparison: all force on the thrusters", {"allocation": "thrusters-only"}, False),
     "ardusub": ("ArduSub ALT_HOLD-style cascade, thrusters only", {"law": "ardusub"}, False),
@@ -87,9 +88,14 @@ CONTROLLERS: dict[str, tuple[str, dict, bool]] = {
     "adaptive": ("(a)-(c) + tau_f 2 s + adaptive reference/feedforward (M, beta identified online)",
                  {"allocation": "applied", **SD, "tau_f_s": 2.0, "feedforward": "adaptive", "ff_filter_s": 0.5},
                  True),
+    # Dwell on a leaky tank: 1 s here, since with the damping scheduled a 2 s dwell
+    # keeps a 2-3 cm limit cycle at beta 5 (the valve chases it); 2 s elsewhere.
+    "matched": ("(a)-(c) + tau_f 2 s + adaptive feedforward + damping scheduled to the design's M/beta, 1 s dwell",
+                {"allocation": "applied", **SD, "tau_f_s": 2.0, "feedforward": "adaptive", "ff_filter_s": 0.5,
+                 "damping_schedule": "match"}, dict(ballast_min_on_s=1.0, ballast_min_off_s=1.0)),
 }
-RECOMMENDED = "adaptive"
-GOAL_CANDIDATES = ("model-ff", "adaptive")
+RECOMMENDED = "matched"
+GOAL_CANDIDATES = ("model-ff", "adaptive", "matched")
 
 
 def controller_keys(name: str, tank_model: str) -> dict:
@@ -99,7 +105,7 @@ def controller_keys(name: str, tank_model: str) -> dict:
     if matched:
         keys["tank_design"] = tank_model
         if tank_model == "leaky":
-            keys.update(DWELL_LEAKY)
+            keys.update(DWELL_LEAKY if matched is True else matched)
     return keys
 
 

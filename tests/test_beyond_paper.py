@@ -281,6 +281,65 @@ def test_reference_feedforward_climbs_with_the_minimum_impulse():
     assert f["max_abs_error_m"] < 0.25
 
 
+# --- (e) damping scheduled on the identified vehicle ---------------------------------------------
+
+def _phase_margin_deg(m_kg, beta, k=TABLE1.k_pi, tau=TABLE1.tau_pi_s):
+    """Of L(s) = K (tau s + 1) / (s^2 (M s + beta)): the PI on the heave dynamics, eq. (23)."""
+    w = np.logspace(-4, 2, 200_000)
+    s = 1j * w
+    L = k * (tau * s + 1) / (s ** 2 * (m_kg * s + beta))
+    return 180.0 + float(np.degrees(np.angle(L[np.argmin(np.abs(np.abs(L) - 1.0))])))
+
+
+@pytest.mark.parametrize("m_kg,beta", [(66.0, 5.0), (100.0, 5.0), (50.0, 5.0), (100.0, 15.8), (66.0, 50.0)])
+def test_matched_damping_gives_the_vehicle_the_design_models_time_constant(m_kg, beta):
+    """After the descent of a trim run the identifier knows M and beta, and D = M beta_m / M_m - beta
+    (never negative).  The vehicle plus D has the design model's M/beta, and the PI loop's phase
+    margin is back near the design's 42 degrees (38-47 over the grid's masses) where beta = 5 alone
+    leaves 5-14.
+    """
+    cell = Cell("trim", m_kg, beta, "integrating", 0.005, 0.005)
+    cp = controller_params("matched", "integrating", cell.initial_tank_kg)
+    ctrl = make_controller(cp)
+    plant = HeavePlant(cell.vehicle(), PlantState(depth_m=0.0, tank_kg=cell.initial_tank_kg))
+    for i in range(3000):                                    # 300 s: the descent and some hold
+        out = ctrl.step(cell.setpoint(i * 0.1), plant.state.depth_m)
+        plant.advance(0.1, out.ballast_cmd, out.pwm_cmd)
+    st = ctrl.state()
+    want = max(0.0, st["model_mass_kg"] * TABLE1.model_damping_n_s_m / TABLE1.model_mass_kg
+               - st["model_damping_n_s_m"])
+    assert st["damping_n_s_m"] == pytest.approx(want, abs=1e-9)
+    true_want = max(0.0, m_kg * 15.8 / 66.0 - beta)
+    assert st["damping_n_s_m"] == pytest.approx(true_want, rel=0.15, abs=0.5)
+    design_pm = _phase_margin_deg(66.0, 15.8)
+    assert 41.0 < design_pm < 43.0
+    got = _phase_margin_deg(m_kg, beta + st["damping_n_s_m"])
+    assert got >= design_pm - 5.0 or got >= _phase_margin_deg(m_kg, beta)    # never less than the bare loop's
+    if beta < 15.8:
+        assert _phase_margin_deg(m_kg, beta) < 15.0                          # what the schedule repairs
+
+
+def test_matched_damping_needs_the_identifier_and_is_refused_otherwise():
+    with pytest.raises(ValueError, match="damping_schedule"):
+        make_controller(TABLE1.with_(allocation="applied", damping_schedule="match"))
+    with pytest.raises(ValueError, match="damping_schedule"):
+        make_controller(TABLE1.with_(damping_schedule="sometimes"))
+    assert not TABLE1.with_(damping_schedule="match", feedforward="adaptive").is_paper
+
+
+def test_matched_damping_trims_a_lightly_damped_vehicle_the_adaptive_set_cannot():
+    """beta = 5 (Table 1's PI: 5-14 degrees of margin on the quantised loop): the adaptive set keeps a
+    limit cycle that the thrusters hold (tens of mN for ever); with the damping scheduled the vehicle
+    settles within 2 cm, the thrusters stop and the integrating tank's valve rests.
+    """
+    cell = Cell("trim", 100.0, 5.0, "integrating", 0.005, 0.005)
+    adaptive, _ = simulate("adaptive", cell)
+    matched, _ = simulate("matched", cell)
+    assert adaptive["steady_mean_abs_thrust_n"] > 0.01 and adaptive["steady_valve_rest_fraction"] < 0.1
+    assert matched["settle_time_s"] is not None and matched["settle_time_s"] < 300
+    assert matched["steady_mean_abs_thrust_n"] <= 0.005 and matched["steady_valve_rest_fraction"] >= 0.9
+
+
 # --- the study: regression on its headline figures --------------------------------------------
 
 @pytest.fixture(scope="module")
@@ -288,7 +347,7 @@ def headline():
     cells = [Cell("profile", 66.0, 15.8, "leaky"), Cell("profile", 66.0, 15.8, "integrating"),
              Cell("trim", 66.0, 15.8, "leaky", 0.005, 0.005), Cell("trim", 66.0, 15.8, "integrating", 0.005, 0.005),
              Cell("trim", 66.0, 15.8, "integrating", 0.1, 0.05)]
-    names = ["paper", "thrusters-only", "ardusub", "model-ff", "adaptive"]
+    names = ["paper", "thrusters-only", "ardusub", "model-ff", "adaptive", "matched"]
     return run_grid(cells, names, workers=2, keep_traces=lambda c: False)["results"]
 
 
@@ -313,7 +372,7 @@ def test_headline_profile(headline):
         paper, thr = _f(headline, "paper", k), _f(headline, "thrusters-only", k)
         assert 0.25 < paper["rms_error_m"] < 0.40 and paper["final_error_m"] < -0.3
         assert 0.08 < thr["rms_error_m"] < 0.2 and abs(thr["thruster_impulse_n_s"] - 65.5) < 3.0
-        for name in ("model-ff", "adaptive"):
+        for name in ("model-ff", "adaptive", "matched"):
             f = _f(headline, name, k)
             assert f["rms_error_m"] <= 0.5 * paper["rms_error_m"]
             assert 15.8 * 4.0 - 1.0 <= f["thruster_impulse_n_s"] <= thr["thruster_impulse_n_s"]
@@ -337,7 +396,7 @@ def test_headline_trim(headline):
     k_l, k_i = "trim/leaky/M66/b15.8/trim5g/off+5g", "trim/integrating/M66/b15.8/trim5g/off+5g"
     paper = _f(headline, "paper", k_l)
     assert paper["steady_depth_p2p_m"] > 0.1 and abs(paper["tank_error_kg"]) < 0.002
-    for name in ("model-ff", "adaptive"):
+    for name in ("model-ff", "adaptive", "matched"):
         for key, rest in ((k_l, (0.5, 0.61)), (k_i, (0.9, 1.0)), ("trim/integrating/M66/b15.8/trim100g/off+50g",
                                                                   (0.9, 1.0))):
             f = _f(headline, name, key)
