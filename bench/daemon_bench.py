@@ -22,7 +22,7 @@ from bridge.mavlink_link import connect, override_channels, pwm_pct_to_us
 from controller.complementary import ComplementaryController
 from sim import sitl
 
-from bench.procfs import cpu_s, rss_kb
+from bench.procfs import cpu_s, rss_kb, run_s
 
 
 def _pct(xs, q):
@@ -90,12 +90,13 @@ def bench_tick(opts) -> dict:
 
 
 def run_loop(rate_hz: float, duration_s: float, tmp: Path, sensor_hz: float = 20.0, code_root: Path | None = None,
-             mavlink: dict | None = None) -> dict:
+             mavlink: dict | None = None, trace: bool = True) -> dict:
     """The real daemon against the real SITL vehicle at one control rate, on the wall clock.
 
     ``code_root``: run both programs from another checkout of the project (the
     before/after comparison runs an earlier commit's code beside this one).
-    ``mavlink``: further [mavlink] keys for the daemon (e.g. receive = "on_arrival")."""
+    ``mavlink``: further [mavlink] keys for the daemon (e.g. receive = "on_arrival").
+    ``trace``: write the per-tick trace (off: the daemon as deployed; no sample-age figure)."""
     where = {} if code_root is None else {"extra_env": {"PYTHONPATH": str(code_root)}, "cwd": str(code_root)}
     conf = Path(code_root) / "config" if code_root is not None else sitl.CONFIG_DIR   # each version's own schema
     port = sitl.free_udp_port()
@@ -110,7 +111,7 @@ def run_loop(rate_hz: float, duration_s: float, tmp: Path, sensor_hz: float = 20
     time.sleep(0.5)
     env = dict(os.environ, **where.get("extra_env", {}))
     bridge = subprocess.Popen([sys.executable, "-m", "bridge.cli", "run", "--config", str(cfg), "--duration",
-                               str(duration_s), "--stats", str(stats_f), "--trace", str(trace_f)],
+                               str(duration_s), "--stats", str(stats_f)] + (["--trace", str(trace_f)] if trace else []),
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, cwd=where.get("cwd"))
     rss = []
     t0 = time.monotonic()
@@ -120,7 +121,9 @@ def run_loop(rate_hz: float, duration_s: float, tmp: Path, sensor_hz: float = 20
             bridge.returncode = os.waitstatus_to_exitcode(status)
             break
         time.sleep(1.0)
-        r, c = rss_kb(bridge.pid), cpu_s(bridge.pid)
+        r, c = rss_kb(bridge.pid), run_s(bridge.pid)
+        if c is None:
+            c = cpu_s(bridge.pid)
         if r is not None and c is not None:
             rss.append((round(time.monotonic() - t0, 1), r, c))
         if time.monotonic() - t0 > duration_s + 30:
@@ -135,8 +138,10 @@ def run_loop(rate_hz: float, duration_s: float, tmp: Path, sensor_hz: float = 20
     else:
         cpu_pct = float("nan")
     st = json.loads(stats_f.read_text())
-    tr = sitl.from_first_sample(sitl.read_trace(trace_f))
-    old = int((tr["sample_age_s"] > 1.0 / sensor_hz + 0.002).sum())
+    old = None
+    if trace:
+        tr = sitl.from_first_sample(sitl.read_trace(trace_f))
+        old = int((tr["sample_age_s"] > 1.0 / sensor_hz + 0.002).sum())
     return {"rate_hz": rate_hz, "duration_s": duration_s, "ticks": st["ticks"], "overruns": st["overruns"],
             "skipped_ticks": st["skipped_ticks"], "stale_ticks": st["stale_ticks"],
             "lateness_median_ms": st["lateness_median_s"] * 1e3, "lateness_p99_ms": st["lateness_p99_s"] * 1e3,
@@ -174,9 +179,11 @@ def bare_sleep_loop(rate_hz: float, duration_s: float) -> dict:
 def bench_loop(opts) -> dict:
     """Loop timing at 10, 50, 100 and 400 Hz; CPU per simulated second; resident memory over the run.
 
-    10 Hz runs twice, reading the sockets once per tick (the default) and
-    waking for every datagram ([mavlink] receive = "on_arrival"): the CPU
-    ratio of the two, in one run, is what reading per tick saves.  400 Hz is
+    CPU at 10 Hz is also measured as deployed (no trace file), reading the
+    sockets once per tick (the default) and waking for every datagram
+    ([mavlink] receive = "on_arrival"), three alternated runs each: the
+    ratio of the medians, in one run, is what reading per tick saves.  CPU
+    is the scheduler's nanosecond sum (/proc/PID/task/*/schedstat).  400 Hz is
     judged beside a bare sleep loop at the same rate, the machine's floor."""
     tmp = Path(tempfile.mkdtemp(prefix="bench-loop-"))
     plan = [(10, 30), (50, 30), (100, 30), (400, 60)] if not opts.quick else [(10, 5), (100, 5), (400, 5)]
@@ -197,14 +204,21 @@ def bench_loop(opts) -> dict:
              "sampled every 1 s"),
         ]
         if rate == 10:
-            a = run_loop(rate, dur, tmp, mavlink={"receive": "on_arrival"})
-            a["receive"] = "on_arrival"
-            runs.append(a)
-            rows += [(f"{rate} Hz CPU, waking for every datagram (receive = on_arrival)",
-                      round(a["cpu_pct_of_core"], 2), "% of a core",
-                      f"per tick / on arrival = {r['cpu_pct_of_core'] / a['cpu_pct_of_core']:.2f}; "
-                      f"lateness p99 {a['lateness_p99_ms']:.3f} ms; sample older than 50 ms: "
-                      f"{a['ticks_with_sample_older_than_sensor_period']}")]
+            # CPU as deployed (no trace), both receive modes, alternated so the machine's drift
+            # falls on both; medians of the runs.
+            n_cpu, d_cpu = (3, 20) if not opts.quick else (1, 5)
+            cpu = {"per_tick": [], "on_arrival": []}
+            for _ in range(n_cpu):
+                for mode in cpu:
+                    c = run_loop(rate, d_cpu, tmp, mavlink={"receive": mode}, trace=False)
+                    cpu[mode].append(c["cpu_pct_of_core"])
+            med = {m: statistics.median(v) for m, v in cpu.items()}
+            runs.append({"rate_hz": rate, "cpu_pct_no_trace": cpu})
+            rows += [(f"{rate} Hz CPU as deployed (no trace), per tick / on arrival, median of {n_cpu}",
+                      f"{med['per_tick']:.2f} / {med['on_arrival']:.2f}", "% of a core",
+                      f"ratio {med['per_tick'] / med['on_arrival']:.2f}; runs "
+                      + ", ".join(f"{x:.2f}" for x in cpu["per_tick"]) + " / "
+                      + ", ".join(f"{x:.2f}" for x in cpu["on_arrival"]))]
         if rate == 400:
             b = bare_sleep_loop(rate, dur)
             rows += [(f"{rate} Hz bare sleep loop (the machine's floor): overruns; p99 / max",

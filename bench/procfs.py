@@ -16,6 +16,24 @@ def cpu_s(pid: int) -> float | None:
         return None
 
 
+def run_s(pid: int) -> float | None:
+    """Time on a CPU of every thread of a process, in ns precision (the scheduler's own sum,
+    /proc/PID/task/*/schedstat), where /proc/PID/stat counts whole clock ticks: 10 ms each,
+    as much as a 10 Hz daemon runs in a second."""
+    try:
+        tids = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return None
+    total = 0
+    for t in tids:
+        try:
+            with open(f"/proc/{pid}/task/{t}/schedstat") as f:
+                total += int(f.read().split()[0])
+        except (OSError, IndexError, ValueError):
+            continue
+    return total / 1e9
+
+
 def thread_cpu_s(pid: int) -> dict[int, tuple[str, float]]:
     """{tid: (kind, utime + stime)} of every thread of a process: kind is "main" for the main thread,
     Zenoh's runtime threads by their name without the number ("rx", "tx", "net", "app", ...), and

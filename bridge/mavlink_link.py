@@ -242,7 +242,69 @@ def frame_msgid(data: bytes) -> int | None:
     return None
 
 
-def recv_datagram(conn, wanted: frozenset[int] | None = None, post: bool = True) -> tuple[list, int, bytes] | None:
+class FastDecoder:
+    """One message type decoded straight from an unsigned MAVLink 2 datagram, with pymavlink's own tables.
+
+    pymavlink's parser builds a full message object per frame (header
+    unpack, CRC, field unpack, an object with every field and its metadata):
+    about 130 us a frame with the cold caches of a loop that sleeps between
+    ticks, the largest part of the daemon's CPU at 10 Hz.  For the one
+    message the loop reads many times a second (the depth source) this does
+    the same checks with pymavlink's own pieces: the frame's length, the
+    X.25 CRC with the type's CRC_EXTRA (pymavlink's x25crc), and the payload
+    through the type's own struct, zero-padded since MAVLink 2 trims trailing
+    zeros.  Anything else (signed, MAVLink 1, a bad CRC or length, another
+    ID) returns None and is left to pymavlink, which decides as before.
+    """
+
+    def __init__(self, name: str):
+        cls = mavlink.mavlink_map[getattr(mavlink, f"MAVLINK_MSG_ID_{name}")]
+        self.msgid, self.crc_extra = cls.id, cls.crc_extra
+        self._unpack, self._size = cls.unpacker.unpack, cls.unpacker.size
+        self._pad = bytes(self._size)
+        names = tuple(cls.ordered_fieldnames)
+        if any(cls.array_lengths):
+            raise ValueError(f"{name} has array fields: not decoded on the fast path")
+
+        class Message:                      # what the node reads of a message, and no more
+            __slots__ = names + ("_buf", "_sys", "_comp")
+
+            def get_type(self):
+                return name
+
+            def get_srcSystem(self):
+                return self._sys
+
+            def get_srcComponent(self):
+                return self._comp
+
+            def get_msgbuf(self):
+                return self._buf
+
+        self._cls, self._names = Message, names
+
+    def decode(self, data: bytes):
+        n = len(data)
+        if n < 12 or data[0] != 0xFD or data[2] != 0 or n != 12 + data[1] \
+                or (data[7] | data[8] << 8 | data[9] << 16) != self.msgid:
+            return None
+        buf = bytearray(data[1:n - 2])
+        buf.append(self.crc_extra)
+        if mavlink.x25crc(buf).crc != (data[n - 2] | data[n - 1] << 8):
+            return None
+        payload = data[10:n - 2]
+        if len(payload) > self._size:
+            return None
+        values = self._unpack(payload + self._pad[len(payload):])
+        m = self._cls()
+        for k, v in zip(self._names, values):
+            setattr(m, k, v)
+        m._buf, m._sys, m._comp = bytes(data), data[5], data[6]
+        return m
+
+
+def recv_datagram(conn, wanted: frozenset[int] | None = None, post: bool = True,
+                  fast: FastDecoder | None = None) -> tuple[list, int, bytes] | None:
     """The messages of the next UDP datagram, each datagram parsed on its own.
 
     pymavlink's parser keeps a partial frame across reads, which suits a
@@ -256,6 +318,9 @@ def recv_datagram(conn, wanted: frozenset[int] | None = None, post: bool = True)
     per-message bookkeeping (its ``messages`` table), which a caller that
     dispatches messages itself does not read.
 
+    ``fast``: a FastDecoder for the message read most often (the happy path
+    of one unsigned frame of its type; anything else goes to pymavlink).
+
     Returns (messages, bytes dropped, skipped datagram or b""), or None when
     nothing is waiting.
     """
@@ -266,6 +331,10 @@ def recv_datagram(conn, wanted: frozenset[int] | None = None, post: bool = True)
         mid = frame_msgid(data)
         if mid is not None and mid not in wanted:
             return [], 0, bytes(data)
+    if fast is not None:
+        m = fast.decode(data)
+        if m is not None:
+            return [m], 0, b""
     mav = conn.mav
     msgs = mav.parse_buffer(data) or []
     dropped = len(mav.buf) - mav.buf_index

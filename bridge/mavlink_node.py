@@ -24,7 +24,7 @@ from collections import deque
 from .config import ConfigError
 from .depth import DepthValidator
 from .transports import ActuatorSink, Transport
-from .mavlink_link import (RC_IGNORE, SigningKeyError, ballast_to_relays, ballast_to_servo_us, connect,
+from .mavlink_link import (RC_IGNORE, FastDecoder, SigningKeyError, ballast_to_relays, ballast_to_servo_us, connect,
                            enable_rx_stamps, is_datagram, last_rx_realtime_s, link_fd, load_signing_key, mavlink,
                            msg_ids, override_channels, pressure_to_depth_m, pwm_pct_to_us, recv_datagram,
                            relative_alt_to_depth_m, setup_signing, vfr_alt_to_depth_m)
@@ -79,6 +79,7 @@ class MavlinkNode(Transport, ActuatorSink):
                      "waking for every message instead")
         self._backlog = False
         self._rx_t = 0.0                        # arrival of the datagram being handled, daemon clock
+        self._rx_conn = None                    # ... or the link to ask the kernel for it
         self._rt_to_mono = 0.0                  # CLOCK_REALTIME - CLOCK_MONOTONIC, taken per pass
         self.signing = bool(m["signing_key_file"])
         if self.signing:
@@ -95,6 +96,9 @@ class MavlinkNode(Transport, ActuatorSink):
         # The depth source is a MAVLink message unless depth comes from another bus ("CAN").
         depth_msgs = {self.depth_source} if hasattr(mavlink, f"MAVLINK_MSG_ID_{self.depth_source}") else set()
         self._wanted = msg_ids({*depth_msgs, *HANDLED})
+        # The depth message, 10-50 times a second, skips pymavlink's message objects; not
+        # with signing, whose checks (and unsigned-frame policy) stay pymavlink's.
+        self._fast = FastDecoder(self.depth_source) if depth_msgs and not self.signing else None
         self._logged_kinds: set[str] = set()
         self.ap_heartbeat_t: float | None = None
         self.last_stamp_ms = -1
@@ -153,6 +157,13 @@ class MavlinkNode(Transport, ActuatorSink):
                 backlog |= self._drain(c)
             self._backlog = backlog
 
+    def _arrival_t(self) -> float:
+        """The daemon-clock arrival time of the datagram being handled (asked of the kernel once:
+        only the depth source and heartbeats need it, before the next datagram is read)."""
+        if self._rx_t is None:
+            self._rx_t = self._arrival(self._rx_conn)
+        return self._rx_t
+
     def _arrival(self, conn) -> float:
         """The daemon-clock arrival time of the datagram just read from conn."""
         now = self.stamp()
@@ -175,12 +186,12 @@ class MavlinkNode(Transport, ActuatorSink):
         while handled < DRAIN_MAX:
             try:
                 if datagrams:
-                    got = recv_datagram(conn, self._wanted, post=False)
+                    got = recv_datagram(conn, self._wanted, post=False, fast=self._fast)
                     if got is None:
                         break
                     msgs, dropped, skipped = got
                     if not skipped:
-                        self._rx_t = self._arrival(conn)
+                        self._rx_conn, self._rx_t = conn, None     # taken when a handler asks
                     if dropped:
                         self._bad("truncated", f"{dropped} bytes of an unfinished frame")
                     if skipped:
@@ -193,7 +204,7 @@ class MavlinkNode(Transport, ActuatorSink):
                     msg = conn.recv_msg()
                     if msg is None:
                         break
-                    self._rx_t = self.stamp()
+                    self._rx_conn, self._rx_t = None, self.stamp()
                     msgs = [msg]
             except Exception as e:          # pymavlink raises on some malformed input
                 if "signature" in str(e).lower():
@@ -229,7 +240,7 @@ class MavlinkNode(Transport, ActuatorSink):
                 if self.ap_heartbeat_t is None:
                     log.info("autopilot %d/%d heartbeat seen (type %d)", src_sys, src_comp, msg.type)
                 self.ap_heartbeat_t = self.vehicle_heard_t = (self.heartbeat_stamp() if self.lockstep
-                                                              else self._rx_t)
+                                                              else self._arrival_t())
         elif mtype == "COMMAND_ACK":
             if (src_sys, src_comp) == (self.ap_sys, self.ap_comp):
                 self._ack(msg)
@@ -262,7 +273,7 @@ class MavlinkNode(Transport, ActuatorSink):
                 return
             t = stamp_ms / 1000.0
         else:
-            t = self._rx_t
+            t = self._arrival_t()
         reason = self.validator.offer(t, z, stamp_ms)
         if reason is None:
             self.last_stamp_ms = stamp_ms

@@ -161,3 +161,56 @@ def test_the_loop_wakes_once_per_tick_not_per_datagram(tmp_path):
     # wake per burst of datagrams (36 a second on a quiet machine, 23 under the suite).
     assert woke["per_tick"] <= 1.5 * rate_hz, woke
     assert woke["on_arrival"] > 1.5 * rate_hz, woke
+
+
+# --- the depth message's fast path: pymavlink's answer, or pymavlink decides -------------------------
+
+from hypothesis import given, settings, strategies as st  # noqa: E402
+
+from bridge.mavlink_link import FastDecoder, mavlink  # noqa: E402
+
+_FAST = {n: FastDecoder(n) for n in ("SCALED_PRESSURE2", "GLOBAL_POSITION_INT", "VFR_HUD")}
+
+
+def _pymavlink(buf: bytes):
+    try:
+        got = mavlink.MAVLink(None).parse_buffer(bytearray(buf)) or []
+    except Exception:
+        return None
+    return got[0] if len(got) == 1 and got[0].get_type() != "BAD_DATA" else None
+
+
+@settings(max_examples=400, deadline=None, derandomize=True)
+@given(ms=st.integers(0, 2**32 - 1), p=st.floats(-1e6, 1e6, width=32), t=st.integers(-2**15, 2**15 - 1),
+       rel=st.integers(-2**31, 2**31 - 1), alt=st.floats(-1e4, 1e4, width=32), sysid=st.integers(1, 255),
+       flip=st.one_of(st.none(), st.tuples(st.integers(0, 40), st.integers(0, 7))))
+def test_the_fast_path_agrees_with_pymavlink_or_leaves_the_frame_to_it(ms, p, t, rel, alt, sysid, flip):
+    """Every field the fast path returns is pymavlink's; a corrupted frame it returns None for."""
+    mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=1)
+    for name, msg in (("SCALED_PRESSURE2", mav.scaled_pressure2_encode(ms, p, 0.0, t, 0)),
+                      ("GLOBAL_POSITION_INT", mav.global_position_int_encode(ms, 0, 0, 0, rel, 0, 0, 0, 0)),
+                      ("VFR_HUD", mav.vfr_hud_encode(0.0, 0.0, 0, 0, alt, 0.0))):
+        buf = bytearray(msg.pack(mav))
+        if flip is not None and flip[0] < len(buf):
+            buf[flip[0]] ^= 1 << flip[1]
+        fast, ref = _FAST[name].decode(bytes(buf)), _pymavlink(bytes(buf))
+        if fast is None:
+            continue                                     # left to pymavlink: it decides as before
+        assert ref is not None and ref.get_type() == name
+        assert (fast.get_srcSystem(), fast.get_srcComponent()) == (ref.get_srcSystem(), ref.get_srcComponent())
+        for f in ref.fieldnames:
+            assert getattr(fast, f) == getattr(ref, f), (name, f)
+        assert fast.get_msgbuf() == bytes(buf)
+    # an unflipped frame always takes the fast path
+    if flip is None:
+        assert _FAST["SCALED_PRESSURE2"].decode(bytes(mav.scaled_pressure2_encode(ms, p, 0.0, t, 0).pack(mav)))
+
+
+def test_the_fast_path_leaves_signed_and_mavlink1_frames_to_pymavlink():
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    mav.signing.secret_key = bytes(32)
+    mav.signing.sign_outgoing = True
+    signed = mav.scaled_pressure2_encode(1, 1013.0, 0.0, 0, 0).pack(mav)
+    assert signed[2] & 1 and _FAST["SCALED_PRESSURE2"].decode(bytes(signed)) is None
+    v1 = bytes([0xFE, 14, 0, 1, 1, 137]) + bytes(16)
+    assert _FAST["SCALED_PRESSURE2"].decode(v1) is None
