@@ -103,10 +103,13 @@ def test_failsafe_entry_and_exit_are_events_and_visible_in_telemetry(procs, tmp_
     entered, cleared = ev[1], ev[2]
     assert entered["severity"] == "critical" and "depth_stale" in entered["text"] and "surface" in entered["text"]
     assert cleared["severity"] == "notice" and "depth_stale cleared" in cleared["text"]
-    # Mission times: the dropout starts at vehicle time 4 s and the sample times out 1 s later.
-    assert 4.0 < entered["t_s"] < 6.5 and cleared["t_s"] > entered["t_s"] + 2.0
-    assert [e["seq"] for e in ev] == [1, 2, 3, 4]
+    # The dropout starts at vehicle time 4 s and the sample times out 1 s later.  The vehicle's
+    # clock starts with its first sample, which is when the daemon sees its first depth (the
+    # two processes start in either order: here it is the daemon's clock that counts).
     tel = col.records("telemetry")
+    t_first = next(r["t_s"] for r in tel if r["depth_m"] is not None)
+    assert 4.0 < entered["t_s"] - t_first < 6.5 and cleared["t_s"] > entered["t_s"] + 2.0, (entered, t_first)
+    assert [e["seq"] for e in ev] == [1, 2, 3, 4]
     during = [r for r in tel if entered["t_s"] <= r["t_s"] < cleared["t_s"]]
     assert during and all(r["failsafe"] == "surface" and r["ballast_cmd"] == -1 and not r["in_control"]
                           for r in during)
