@@ -62,25 +62,24 @@ def thread_cpu_s(pid: int) -> dict[int, tuple[str, float]]:
     return out
 
 
-def rss_kb(pid: int) -> int | None:
+def _kb_field(path: str, prefix: str) -> int | None:
+    """The kB value of the first line starting with prefix in a /proc file, or None."""
     try:
-        with open(f"/proc/{pid}/status") as f:
+        with open(path) as f:
             for line in f:
-                if line.startswith("VmRSS:"):
+                if line.startswith(prefix):
                     return int(line.split()[1])
     except OSError:
         return None
     return None
 
 
+def rss_kb(pid: int) -> int | None:
+    return _kb_field(f"/proc/{pid}/status", "VmRSS:")
+
+
 def pss_kb(pid: int) -> int | None:
     """Proportional set size: RSS with each shared page (the interpreter, numpy's and scipy's
     libraries) divided among the processes sharing it, from /proc/PID/smaps_rollup."""
-    try:
-        with open(f"/proc/{pid}/smaps_rollup") as f:
-            for line in f:
-                if line.startswith("Pss:"):
-                    return int(line.split()[1])
-    except OSError:
-        return None
+    return _kb_field(f"/proc/{pid}/smaps_rollup", "Pss:")
     return None

@@ -241,7 +241,12 @@ class Daemon:
         this sleeps; at rates under 1/DEFER_MAX_S it still reads every DEFER_MAX_S,
         so a ground station's request waits no longer than that."""
         fds = self._fd_handlers
-        if not fds or not any(t.wake_on_input for t in self._fd_owners):
+        wake = False
+        for t in self._fd_owners:            # a plain loop: no generator allocated per tick
+            if t.wake_on_input:
+                wake = True
+                break
+        if not fds or not wake:
             if max_wait_s > DEFER_MAX_S and fds:
                 time.sleep(DEFER_MAX_S)
                 for h in fds.values():
