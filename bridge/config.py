@@ -198,6 +198,11 @@ CONTROLLER = Section("controller", (
     Key("damping_schedule", str, "fixed", choices=("fixed", "match"),
         doc="match (needs feedforward = adaptive): add the damping that gives the identified vehicle the "
             "design model's M/beta, at least damping_n_s_m"),
+    Key("depth_filter", str, "none", choices=("none", "model"),
+        doc="model: the loop runs on depth filtered through the heave model and the force applied "
+            "(a Kalman filter that also estimates the unknown steady force)"),
+    Key("depth_filter_force_walk_n", float, 1e-4, 1e-9, 100.0,
+        doc="how fast the depth filter lets the unknown force wander, N/sqrt(s)"),
     Key("ardusub_pos_p", float, 3.0, 0.0, 100.0, doc="PSC_POSZ_P, 1/s"),
     Key("ardusub_accel_max_m_s2", float, 1.0, 0.0, 100.0, doc="PILOT_ACCEL_Z (100 cm/s^2)"),
     Key("ardusub_speed_max_m_s", float, 5.0, 0.01, 100.0, doc="PILOT_SPEED_UP/DN (500 cm/s)"),
@@ -227,7 +232,8 @@ ACTUATORS = Section("actuators", (
 
 _PASSED_THROUGH = ("law", "pwm_quantiser", "pwm_sd_leak_s", "ballast_quantiser", "ballast_min_on_s",
                    "ballast_min_off_s", "tank_design", "feedforward", "model_mass_kg", "model_damping_n_s_m",
-                   "ff_filter_s", "damping_n_s_m", "damping_schedule", "ardusub_pos_p", "ardusub_accel_max_m_s2",
+                   "ff_filter_s", "damping_n_s_m", "damping_schedule", "depth_filter",
+                   "depth_filter_force_walk_n", "ardusub_pos_p", "ardusub_accel_max_m_s2",
                    "ardusub_speed_max_m_s", "ardusub_vel_p", "ardusub_vel_i", "ardusub_vel_imax",
                    "ardusub_vel_filt_hz", "ardusub_acc_p", "ardusub_acc_i", "ardusub_acc_d", "ardusub_acc_imax",
                    "ardusub_acc_filt_hz", "ardusub_thr_filt_hz", "estimator_noise_m", "estimator_jerk_m_s3")

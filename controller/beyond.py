@@ -76,7 +76,24 @@ damping_schedule = "match" (with feedforward = "adaptive")
     taken away).  Cost: D acts on w_hat, so a noisy sensor's noise reaches
     the thrusters times D.
 
-The step is plain floats and allocates only its result (~3-5 us).
+depth_filter = "model"
+    The loop (PI, reference, D) runs on depth filtered by the Kalman filter
+    of controller/estimator.ModelKalman: the heave model (M, beta: the
+    identified ones with feedforward = "adaptive", else the model's) driven
+    by the force the controller applied (thrust plus its tank model's
+    force), with an unknown steady force d that may wander at
+    depth_filter_force_walk_n N/sqrt(s).  With 1e-4 it corrects the model at
+    about 0.03 Hz, so the sensor's noise between 0.03 and 0.1 Hz, which the
+    split sends to the tank (its target moved 0.2-0.3 g and kept the valve
+    working 86-89 % of the time with 2 mm of noise), is cut by more than
+    half, and the noise above by a factor of 5-100.  The identifier keeps
+    the raw depth and the depth-only filter's rate (its data must not come
+    from the model it estimates); D uses the filter's heave rate.  Cost: a
+    wrong model is believed for about 30 s; a badly identified one (a
+    noisy hold, where the identifier drifts to its lower mass bound) makes
+    the loop worse than without it.  ``error_m`` stays z_d - z as measured.
+
+The step is plain floats and allocates only its result (~3-5 us; the depth filter adds about 1 us).
 """
 from __future__ import annotations
 
@@ -84,7 +101,7 @@ import math
 
 from .complementary import ComplementaryController, ControlOutput, _unpack, cascade
 from .design import TF, ControllerParams, DiscreteDesign, discretise, make_discrete
-from .estimator import DepthKalman
+from .estimator import DepthKalman, ModelKalman
 from .identify import HeaveIdentifier
 from .quantise import quantise_pwm
 from .quantise_memory import BallastQuantiser, SigmaDeltaPWM
@@ -145,6 +162,14 @@ class AugmentedController(ComplementaryController):
         self._est = DepthKalman(p.rate_hz, p.estimator_noise_m, p.estimator_jerk_m_s3)
         if est is not None:
             self._est.z, self._est.w, self._est.a, self._est.started = est.z, est.w, est.a, est.started
+        mkf = getattr(self, "_mkf", None)
+        self._mkf = None
+        if p.depth_filter == "model":
+            self._mkf = ModelKalman(p.rate_hz, p.model_mass_kg, p.model_damping_n_s_m, p.estimator_noise_m,
+                                    p.depth_filter_force_walk_n)
+            if mkf is not None:                              # retune: keep what it knows
+                for k in ("z", "w", "d", "p00", "p01", "p02", "p11", "p12", "p22", "started"):
+                    setattr(self._mkf, k, getattr(mkf, k))
         self._rf = [1.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0]
         self._ff = p.feedforward in ("model", "adaptive")
         self._adapt = p.feedforward == "adaptive"
@@ -172,6 +197,8 @@ class AugmentedController(ComplementaryController):
         m, b = idf.mass_kg, idf.damping_n_s_m
         t_cap = self.params.model_mass_kg / self.params.model_damping_n_s_m
         self._ff_m, self._ff_b = m, b
+        if self._mkf is not None:
+            self._mkf.set_model(m, b)
         self._set_reference(m, b) if m / b <= t_cap else self._set_reference(t_cap * b, b)
         if self._match:
             p = self.params
@@ -202,6 +229,8 @@ class AugmentedController(ComplementaryController):
         """At rest with the tank holding tank_initial_kg (all zeros for an empty tank)."""
         super().reset()
         self._est.reset()
+        if self._mkf is not None:
+            self._mkf.reset()
         p = self.params
         uc0 = p.g_m_s2 * p.tank_initial_kg if not self._thr_only else 0.0
         self._slp = [0.0, 0.0]
@@ -265,6 +294,11 @@ class AugmentedController(ComplementaryController):
         e = depth_setpoint_m - depth_m
         if e - e != 0.0:
             return ControlOutput(e, 0.0, 0.0, 0.0, 0, 0, True)
+        z_raw = depth_m
+        mkf = self._mkf
+        if mkf is not None:
+            depth_m = mkf.correct(depth_m)           # the loop runs on the model-filtered depth
+            e = depth_setpoint_m - depth_m
         uff = 0.0
         if self._ff:
             # reference z_r = z_d / ((T1 s + 1)(T2 s + 1)), exact (ZOH) states r1, r2 = z_r;
@@ -286,9 +320,9 @@ class AugmentedController(ComplementaryController):
             dr = 0.0
         if self._damp != 0.0 or self._adapt:
             est = self._est
-            est.update(depth_m)
+            est.update(z_raw)
             if self._damp != 0.0:
-                uff += self._damp * (dr - est.w)
+                uff += self._damp * (dr - (est.w if mkf is None else mkf.w))
         self._u_ff = uff
         sa, sb = self._sa, self._sb
         a_out = self._a_b0 * e + sa
@@ -323,11 +357,12 @@ class AugmentedController(ComplementaryController):
             pwm = self._pwm.step(u2)
         else:
             pwm = quantise_pwm(u2, self._alpha2, self._pwm_step, self._pwm_max)
-        if self._adapt:
-            idf = self._idf
-            bq_force = 0.0 if self._thr_only else self._ballast.force_n
-            if idf.update(depth_m, self._est.w, self._alpha2 * pwm + bq_force):
+        if self._adapt or mkf is not None:
+            applied = self._alpha2 * pwm + (0.0 if self._thr_only else self._ballast.force_n)
+            if mkf is not None:
+                mkf.predict(applied)
+            if self._adapt and self._idf.update(z_raw, self._est.w, applied):
                 self._adapt_reference()
         self._last_e = e
         self._last_uc = uc
-        return ControlOutput(depth_setpoint_m - depth_m, uc, u1, u2, bcmd, pwm, sat)
+        return ControlOutput(depth_setpoint_m - z_raw, uc, u1, u2, bcmd, pwm, sat)

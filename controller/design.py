@@ -22,6 +22,7 @@ BALLAST_QUANTISERS = ("nearest", "sigma-delta")
 TANK_DESIGNS = ("leaky", "integrating")
 FEEDFORWARDS = ("none", "model", "adaptive")
 DAMPING_SCHEDULES = ("fixed", "match")
+DEPTH_FILTERS = ("none", "model")
 
 
 @dataclass(frozen=True)
@@ -105,6 +106,10 @@ class ControllerParams:
       schedules it from the identified vehicle: D = M_hat beta_m / M_m -
       beta_hat (at least ``damping_n_s_m``), which gives the vehicle the
       design model's time constant M/beta and so the PI its designed margin.
+    * ``depth_filter = "model"``: the loop runs on depth filtered through the
+      heave model (identified, with ``adaptive``) and the force applied, a
+      Kalman filter with an unknown steady force that wanders at
+      ``depth_filter_force_walk_n`` N/sqrt(s) (controller/estimator.py).
     * ``ardusub_*``: gains and limits of the ArduSub-style baseline (ArduSub
       4.x defaults, see controller/ardusub.py); ``estimator_*``: the Kalman
       filter that gives it velocity and acceleration from depth alone.
@@ -140,6 +145,8 @@ class ControllerParams:
     ff_filter_s: float = 1.0
     damping_n_s_m: float = 0.0            # extra damping: D (z_r' - w_hat) added to the force command
     damping_schedule: str = "fixed"       # "match": D from the identified M and beta (gain scheduling)
+    depth_filter: str = "none"            # "model": the loop runs on depth filtered through the heave model
+    depth_filter_force_walk_n: float = 1e-4   # N/sqrt(s): how fast the unknown force may wander
     # ArduSub ALT_HOLD defaults (Sub 4.x, AC_PosControl); SI here, cm inside the law.
     ardusub_pos_p: float = 3.0            # PSC_POSZ_P, 1/s
     ardusub_accel_max_m_s2: float = 1.0   # PILOT_ACCEL_Z 100 cm/s^2
@@ -175,7 +182,7 @@ class ControllerParams:
                 and self.pwm_quantiser == "nearest" and self.ballast_quantiser == "nearest"
                 and self.ballast_min_on_s == 0.0 and self.ballast_min_off_s == 0.0
                 and self.tank_design == "leaky" and self.feedforward == "none" and self.damping_n_s_m == 0.0
-                and self.damping_schedule == "fixed")
+                and self.damping_schedule == "fixed" and self.depth_filter == "none")
 
     @property
     def effective_force_limit_n(self) -> float:
@@ -211,13 +218,16 @@ def check_options(p: ControllerParams) -> None:
     """Refuse an unknown choice or an impossible value of the options beyond the paper."""
     for name, allowed in (("allocation", ALLOCATIONS), ("law", LAWS), ("pwm_quantiser", PWM_QUANTISERS),
                           ("ballast_quantiser", BALLAST_QUANTISERS), ("tank_design", TANK_DESIGNS),
-                          ("feedforward", FEEDFORWARDS), ("damping_schedule", DAMPING_SCHEDULES)):
+                          ("feedforward", FEEDFORWARDS), ("damping_schedule", DAMPING_SCHEDULES),
+                          ("depth_filter", DEPTH_FILTERS)):
         v = getattr(p, name)
         if v not in allowed:
             raise ValueError(f"{name} {v!r} is not one of {allowed}")
     for name in ("pwm_sd_leak_s", "ballast_min_on_s", "ballast_min_off_s", "ff_filter_s", "damping_n_s_m"):
         if not getattr(p, name) >= 0.0:
             raise ValueError(f"{name} = {getattr(p, name)!r} must be >= 0")
+    if not p.depth_filter_force_walk_n > 0.0:
+        raise ValueError(f"depth_filter_force_walk_n = {p.depth_filter_force_walk_n!r} must be > 0")
     if p.damping_schedule == "match" and p.feedforward != "adaptive":
         raise ValueError("damping_schedule = 'match' schedules from the identified vehicle: "
                          "it needs feedforward = 'adaptive'")

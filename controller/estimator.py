@@ -17,6 +17,8 @@ with w = a = 0.
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from scipy import linalg, signal
 
@@ -69,3 +71,97 @@ class DepthKalman:
         self.z = z + self.kz * r
         self.w = w + self.kw * r
         self.a = a + self.ka * r
+
+
+class ModelKalman:
+    """Depth, heave rate and an unknown steady force from depth *and* the force applied.
+
+    The depth-only filter above knows nothing of the vehicle: any depth
+    wiggle inside its bandwidth could be real.  This one knows the heave
+    model and what was commanded, so a 0.3 mm wiggle at 0.05 Hz that no
+    applied force explains is taken for what it is, sensor noise:
+
+        x = (z, w, d),  z' = w,  M w' = -beta w + u + d,  d' = white (force walk),
+        y = z + v,      v white with variance noise_m^2,
+
+    u the force the controller applied (thrust plus the ballast's force
+    through the controller's tank model), d whatever else acts: the
+    buoyancy offset, model error.  The step is the exact (zero-order hold)
+    discretisation, in closed form so the model can follow an online
+    identification (``set_model``) without scipy on the hot path; the
+    covariance is propagated each tick (the time-varying Kalman filter, so
+    d is learnt fast at the start, from a prior of ``force_sd_n``, and then
+    held).  ``force_walk_n`` (N/sqrt(s)) is how fast d may wander: small
+    means little of the sensor's noise gets through, and a slow correction
+    of a model that is wrong.
+
+    Per tick: correct(y) with the measurement, then predict(u) with the
+    force applied over the coming tick; plain floats, about 40 multiply-adds.
+    """
+
+    def __init__(self, rate_hz: float, mass_kg: float, damping_n_s_m: float, noise_m: float,
+                 force_walk_n: float, force_sd_n: float = 1.0, rate_walk_m_s: float = 0.0):
+        self.T = 1.0 / rate_hz
+        self.R = noise_m * noise_m
+        self.qd = force_walk_n * force_walk_n * self.T
+        self.qw = rate_walk_m_s * rate_walk_m_s * self.T
+        self.force_sd_n = force_sd_n
+        self.set_model(mass_kg, damping_n_s_m)
+        self.reset()
+
+    def set_model(self, mass_kg: float, damping_n_s_m: float) -> None:
+        """Closed-form ZOH step of z' = w, M w' = -beta w + u + d (beta > 0)."""
+        T, b = self.T, damping_n_s_m
+        a = b / mass_kg
+        e = math.exp(-a * T)
+        s = (1.0 - e) / a                              # integral of exp(-a t) over the tick
+        self.f_zw, self.f_ww = s, e
+        self.g_z, self.g_w = (T - s) / b, (1.0 - e) / b  # of a held force, on z and on w
+
+    def reset(self) -> None:
+        self.z = self.w = self.d = 0.0
+        self.p00 = self.p01 = self.p02 = self.p11 = self.p12 = self.p22 = 0.0
+        self.started = False
+
+    def correct(self, z_meas: float) -> float:
+        """Fold in one depth sample; returns the filtered depth."""
+        if not self.started:
+            self.z, self.w, self.d = z_meas, 0.0, 0.0
+            self.p00, self.p01, self.p02 = self.R, 0.0, 0.0
+            self.p11, self.p12, self.p22 = 0.0, 0.0, self.force_sd_n * self.force_sd_n
+            self.started = True
+            return z_meas
+        p00, p01, p02 = self.p00, self.p01, self.p02
+        inv = 1.0 / (p00 + self.R)
+        k0, k1, k2 = p00 * inv, p01 * inv, p02 * inv
+        r = z_meas - self.z
+        self.z += k0 * r
+        self.w += k1 * r
+        self.d += k2 * r
+        # P <- (I - K H) P, H = (1, 0, 0)
+        self.p11 -= k1 * p01
+        self.p12 -= k1 * p02
+        self.p22 -= k2 * p02
+        self.p00, self.p01, self.p02 = p00 - k0 * p00, p01 - k0 * p01, p02 - k0 * p02
+        return self.z
+
+    def predict(self, force_n: float) -> None:
+        """Step over one tick with force_n held (positive down)."""
+        a, c, gz, gw = self.f_zw, self.f_ww, self.g_z, self.g_w
+        d = self.d
+        u = force_n + d
+        self.z += a * self.w + gz * u
+        self.w = c * self.w + gw * u
+        # P <- F P F' + Q, F = [[1, a, gz], [0, c, gw], [0, 0, 1]]
+        p00, p01, p02, p11, p12, p22 = self.p00, self.p01, self.p02, self.p11, self.p12, self.p22
+        r00 = p00 + a * p01 + gz * p02
+        r01 = p01 + a * p11 + gz * p12
+        r02 = p02 + a * p12 + gz * p22
+        r11 = c * p11 + gw * p12
+        r12 = c * p12 + gw * p22
+        self.p00 = r00 + a * r01 + gz * r02
+        self.p01 = c * r01 + gw * r02
+        self.p02 = r02
+        self.p11 = c * r11 + gw * r12 + self.qw
+        self.p12 = r12
+        self.p22 = p22 + self.qd

@@ -94,8 +94,14 @@ CONTROLLERS: dict[str, tuple[str, dict, bool | dict]] = {
                 {"allocation": "applied", **SD, "tau_f_s": 2.0, "feedforward": "adaptive", "ff_filter_s": 0.5,
                  "damping_schedule": "match"}, dict(ballast_min_on_s=1.0, ballast_min_off_s=1.0)),
 }
-RECOMMENDED = "matched"
-GOAL_CANDIDATES = ("model-ff", "adaptive", "matched")
+# The loop on depth filtered through the (identified) heave model and the force applied: the
+# sensor's noise inside the loop's bandwidth no longer drives the valve (controller/estimator.py).
+CONTROLLERS["filtered"] = (
+    "matched + the loop on depth filtered through the identified heave model (Kalman, force walk 1e-4 N/sqrt(s))",
+    {**CONTROLLERS["matched"][1], "depth_filter": "model", "depth_filter_force_walk_n": 1e-4},
+    CONTROLLERS["matched"][2])
+RECOMMENDED = "filtered"
+GOAL_CANDIDATES = ("model-ff", "adaptive", "matched", "filtered")
 
 
 def controller_keys(name: str, tank_model: str) -> dict:

@@ -1,0 +1,136 @@
+"""depth_filter = "model": the loop on depth filtered through the heave model and the force applied.
+
+Its defining properties: the step is the exact discretisation of the heave
+model; the covariance is the Kalman filter's; with the right model it
+learns an unknown steady force and takes out most of the sensor's noise;
+and, in the study, it is what lets the valve rest with a noisy sensor.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy import signal
+
+from controller import make_controller
+from controller.design import ControllerParams
+from controller.estimator import ModelKalman
+from sim.compare import Cell, simulate
+from sim.plant import HeavePlant, PlantState, VehicleParams
+
+TABLE1 = ControllerParams()
+G = 9.81
+
+
+@pytest.mark.parametrize("m_kg,beta", [(66.0, 15.8), (50.0, 5.0), (100.0, 50.0)])
+def test_step_is_the_exact_discretisation_of_the_heave_model(m_kg, beta):
+    kf = ModelKalman(10.0, m_kg, beta, 0.002, 1e-4)
+    A = np.array([[0.0, 1.0, 0.0], [0.0, -beta / m_kg, 1.0 / m_kg], [0.0, 0.0, 0.0]])
+    B = np.array([[0.0], [1.0 / m_kg], [0.0]])
+    F, Gd, *_ = signal.cont2discrete((A, B, np.eye(3), np.zeros((3, 1))), 0.1, method="zoh")
+    mine_F = np.array([[1.0, kf.f_zw, kf.g_z], [0.0, kf.f_ww, kf.g_w], [0.0, 0.0, 1.0]])
+    np.testing.assert_allclose(mine_F, F, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose([kf.g_z, kf.g_w, 0.0], Gd[:, 0], rtol=1e-12, atol=1e-15)
+
+
+def test_covariance_and_state_follow_the_kalman_recursion():
+    """Forty ticks of correct/predict against the textbook matrix form (numpy)."""
+    rng = np.random.default_rng(7)
+    m_kg, beta, R, walk = 66.0, 15.8, 0.002 ** 2, 1e-3
+    kf = ModelKalman(10.0, m_kg, beta, 0.002, walk, force_sd_n=0.5)
+    F = np.array([[1.0, kf.f_zw, kf.g_z], [0.0, kf.f_ww, kf.g_w], [0.0, 0.0, 1.0]])
+    Gv = np.array([kf.g_z, kf.g_w, 0.0])
+    Q = np.diag([0.0, 0.0, walk * walk * 0.1])
+    H = np.array([[1.0, 0.0, 0.0]])
+    y = 5.0 + 0.01 * rng.standard_normal(40)
+    u = rng.uniform(-3.0, 3.0, 40)
+    x = np.array([y[0], 0.0, 0.0])
+    P = np.diag([R, 0.0, 0.25])
+    kf.correct(y[0])
+    kf.predict(u[0])
+    x = F @ x + Gv * u[0]
+    P = F @ P @ F.T + Q
+    for k in range(1, 40):
+        K = P @ H.T / (H @ P @ H.T + R)
+        x = x + K[:, 0] * (y[k] - x[0])
+        P = (np.eye(3) - K @ H) @ P
+        assert kf.correct(y[k]) == pytest.approx(x[0], abs=1e-12)
+        kf.predict(u[k])
+        x = F @ x + Gv * u[k]
+        P = F @ P @ F.T + Q
+        mine = np.array([[kf.p00, kf.p01, kf.p02], [kf.p01, kf.p11, kf.p12], [kf.p02, kf.p12, kf.p22]])
+        np.testing.assert_allclose(mine, P, rtol=1e-9, atol=1e-18)
+        np.testing.assert_allclose([kf.z, kf.w, kf.d], x, rtol=1e-9, atol=1e-12)
+
+
+def test_learns_an_unknown_force_and_takes_out_most_of_the_noise():
+    """A vehicle 5 g light, pushed by a known thrust schedule, seen through 2 mm of white noise.
+
+    The filter (right model, linear drag) learns the 49 mN it was not told
+    of to within 10 %, and its depth error is under a fifth of the sensor's
+    noise (0.11 when written).  With a force walk of 1e-4 N/sqrt(s) it
+    corrects the model at about 0.03 Hz: below that it passes the sensor as
+    it is, at 0.03-0.1 Hz (where the tank's target moved most in the study)
+    it keeps under half of the noise (0.42), above 0.1 Hz under a fifth.
+    """
+    vp = VehicleParams(net_buoyancy_kg=0.005, quadratic_drag=False)
+    plant = HeavePlant(vp, PlantState(depth_m=5.0, tank_kg=0.0))
+    kf = ModelKalman(10.0, vp.mass_inertial_kg + vp.mass_added_kg, vp.damping_n_s_m, 0.002, 1e-4)
+    rng = np.random.default_rng(3)
+    n = 12000
+    err_f, err_raw = np.zeros(n), np.zeros(n)
+    for i in range(n):
+        z = plant.state.depth_m
+        y = z + 0.002 * rng.standard_normal()
+        zf = kf.correct(y)
+        err_f[i], err_raw[i] = zf - z, y - z
+        pwm = 10 * int(np.sign(np.sin(2 * np.pi * i / 600.0))) if (i // 300) % 4 == 0 else 0
+        kf.predict(0.343 * pwm)
+        plant.advance(0.1, 0, pwm)
+    true_d = -0.005 * G                       # light: an upward (negative) force
+    assert kf.d == pytest.approx(true_d, rel=0.10)
+    late_f, late_raw = err_f[n // 2:], err_raw[n // 2:]
+    assert np.std(late_f) < np.std(late_raw) / 5.0
+
+    def band(e, lo, hi):
+        spec = np.abs(np.fft.rfft(e - e.mean())) ** 2
+        f = np.fft.rfftfreq(len(e), 0.1)
+        return np.sqrt(spec[(f >= lo) & (f < hi)].sum())
+    assert band(late_f, 0.03, 0.1) < 0.5 * band(late_raw, 0.03, 0.1)
+    assert band(late_f, 0.1, 5.0) < 0.2 * band(late_raw, 0.1, 5.0)
+    assert band(late_f, 0.001, 0.01) > 0.5 * band(late_raw, 0.001, 0.01)     # slow: the sensor is believed
+
+
+def test_option_is_checked_and_retune_keeps_what_the_filter_knows():
+    with pytest.raises(ValueError, match="depth_filter"):
+        make_controller(TABLE1.with_(depth_filter="kalman"))
+    with pytest.raises(ValueError, match="depth_filter_force_walk_n"):
+        make_controller(TABLE1.with_(depth_filter="model", depth_filter_force_walk_n=0.0))
+    assert not TABLE1.with_(depth_filter="model").is_paper
+    p = TABLE1.with_(allocation="applied", depth_filter="model")
+    c = make_controller(p)
+    for i in range(200):
+        c.step(5.0, 5.0 + 0.001 * (i % 3))
+    before = (c._mkf.z, c._mkf.w, c._mkf.d, c._mkf.p22)
+    c.retune(p.with_(k_pi=0.2))
+    assert (c._mkf.z, c._mkf.w, c._mkf.d, c._mkf.p22) == before
+    # the output's error stays the raw z_d - z, not the filtered one
+    assert c.step(5.0, 5.5).error_m == pytest.approx(-0.5)
+
+
+@pytest.mark.parametrize("tank", ["integrating", "leaky"])
+def test_the_valve_rests_with_a_noisy_sensor(tank):
+    """The study's noisy, delayed sensor (2 mm, 0.2 s) on the default vehicle, 5 g light, from the surface.
+
+    matched: the vehicle settles but the sensor's noise, inside the loop's
+    bandwidth, keeps the valve working (at rest 11-14 % of the steady window
+    in the 2026-12-14 grid).  filtered: the valve rests at least half the
+    time, the thrusters rest, and the depth still settles within 2 cm.
+    """
+    cell = Cell("trim", 66.0, 15.8, tank, 0.005, 0.005, 0.002, 0.2)
+    matched, _ = simulate("matched", cell)
+    filtered, _ = simulate("filtered", cell)
+    assert matched["steady_valve_rest_fraction"] < 0.3
+    assert filtered["steady_valve_rest_fraction"] >= 0.5
+    assert filtered["settle_time_s"] is not None and filtered["settle_time_s"] < 600
+    assert filtered["steady_mean_abs_thrust_n"] <= 0.005
+    assert abs(filtered["tank_error_kg"]) < 0.0005
