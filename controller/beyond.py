@@ -180,7 +180,8 @@ class AugmentedController(ComplementaryController):
                                  "model_damping_n_s_m > 0")
             self._set_reference(p.model_mass_kg, p.model_damping_n_s_m)
         idf = getattr(self, "_idf", None)
-        self._idf = HeaveIdentifier(p.rate_hz, p.model_mass_kg, p.model_damping_n_s_m)
+        self._idf = HeaveIdentifier(p.rate_hz, p.model_mass_kg, p.model_damping_n_s_m,
+                                    depth_noise_m=p.estimator_noise_m)
         if idf is not None and self._adapt:                 # retune: keep what was learnt
             self._idf.theta, self._idf.P = idf.theta, idf.P
             self._adapt_reference()
@@ -361,7 +362,7 @@ class AugmentedController(ComplementaryController):
             applied = self._alpha2 * pwm + (0.0 if self._thr_only else self._ballast.force_n)
             if mkf is not None:
                 mkf.predict(applied)
-            if self._adapt and self._idf.update(z_raw, self._est.w, applied):
+            if self._adapt and self._idf.update(z_raw, applied):
                 self._adapt_reference()
         self._last_e = e
         self._last_uc = uc

@@ -1,28 +1,41 @@
 """Online identification of the heave model (M, beta, buoyancy force) from what was applied.
 
-Newton along the heave axis, integrated over a window of W seconds
-(ticks k0 .. k0 + N - 1, commands held over each tick):
+Newton along the heave axis, M w' + beta w = F + b, integrated from 0 to t:
 
-    M (w1 - w0) + beta (z1 - z0) = J + b W,    J = sum of F_k T
+    M w(t) + beta z(t) = C + I(t) + b t,      I(t) = integral of F
 
-where F_k is the force the controller applied over tick k (thrust
-alpha2 * pwm plus the ballast force of its tank model) and b the
-unknown constant force (weight minus buoyancy, positive down).  With
-theta = (M, beta, b) and the regressor phi = (dw, dz, -W) this is the
-linear regression J = phi . theta.  It is solved by recursive least squares
-with exponential forgetting (memory_s), started from the design's prior
-(nominal M and beta, b = 0, prior standard deviations prior_sd) with an
-equation noise of noise_n_s (the velocity estimate's error times M and the
-depth noise times beta: about 0.2 N s).  Forgetting with no excitation (a
-long hold) would blow the covariance up; it is capped at the prior's, so
-the estimate can never become more uncertain than it started.
+where F is the force the controller applied (thrust alpha2 * pwm plus the
+ballast force of its tank model, held over each tick) and b the unknown
+constant force (weight minus buoyancy, positive down).  Averaged over a
+window of W seconds, w becomes v_bar = (z_end - z_start) / W and z its
+window mean z_bar; the difference of two consecutive windows removes C:
 
-Integrated windows need no differentiation of the depth: dz comes from
-two depth samples, dw from the depth-only Kalman filter's velocity (its
-error enters through M dw, small at hover), J is known exactly.
+    M dv + beta dz - b W = dI,   dv = v_bar2 - v_bar1,  dz = z_bar2 - z_bar1,
+                                 dI = mean of I over window 2 - mean over window 1
+
+(dI = J1 + A2 - A1: the first window's impulse and the windows' mean
+impulse since their start, all known exactly).  No velocity estimate
+enters: dv = (z2 - 2 z1 + z0) / W is made of three depth samples, its
+noise sqrt(6) sigma / W (2.4 mm/s for 2 mm and 2 s, against 24 mm/s for
+the depth-only Kalman filter's rate), and dz averages 2 n samples.  With
+theta = (M, beta, b) and phi = (dv, dz, -W) this is the linear regression
+dI = phi . theta, solved by recursive least squares with exponential
+forgetting (memory_s), started from the design's prior (nominal M and
+beta, b = 0, prior standard deviations prior_sd), equation noise noise_n_s.
+
+Two guards against a long hold, where there is nothing to learn:
+
+* a window pair whose dv and dz are both within excite_sigmas of their
+  noise (from the sensor's depth_noise_m) is not used: least squares on
+  regressors that are only noise reads the vehicle as lighter and less
+  damped than it is (the mass ran to its 20 kg bound in 40 minutes of a
+  noisy hold before this gate);
+* forgetting with no excitation would blow the covariance up; it is
+  capped at the prior's, so the estimate never becomes more uncertain
+  than it started.
 
 Estimates are clamped to plausible ranges (M in [m_lo, m_hi], beta in
-[b_lo, b_hi]).  Work per tick: two additions; per window: a 3 x 3 RLS
+[b_lo, b_hi]).  Work per tick: four additions; per window: a 3 x 3 RLS
 update in plain floats, in place (no allocation).
 """
 from __future__ import annotations
@@ -31,7 +44,8 @@ from __future__ import annotations
 class HeaveIdentifier:
     def __init__(self, rate_hz: float, mass_kg: float, damping_n_s_m: float, window_s: float = 2.0,
                  memory_s: float = 300.0, prior_sd=(30.0, 15.0, 0.5), noise_n_s: float = 0.2,
-                 mass_range=(20.0, 300.0), damping_range=(1.0, 300.0)):
+                 mass_range=(20.0, 300.0), damping_range=(1.0, 300.0), depth_noise_m: float = 0.002,
+                 excite_sigmas: float = 3.0):
         self.T = 1.0 / rate_hz
         self.n = max(1, int(round(window_s * rate_hz)))
         self.W = self.n * self.T
@@ -39,6 +53,9 @@ class HeaveIdentifier:
         self.theta0 = (float(mass_kg), float(damping_n_s_m), 0.0)
         self.p0 = tuple(sd * sd for sd in prior_sd)
         self.r = noise_n_s * noise_n_s
+        # the regressors' own noise: dv = (z2 - 2 z1 + z0) / W; dz, the difference of two n-sample means
+        self.dv_min = excite_sigmas * 6.0 ** 0.5 * depth_noise_m / self.W
+        self.dz_min = excite_sigmas * (2.0 / self.n) ** 0.5 * depth_noise_m
         self.m_lo, self.m_hi = mass_range
         self.b_lo, self.b_hi = damping_range
         self.reset()
@@ -48,8 +65,10 @@ class HeaveIdentifier:
         p = self.p0
         self.P = [[p[0], 0.0, 0.0], [0.0, p[1], 0.0], [0.0, 0.0, p[2]]]
         self.count = 0
-        self.J = 0.0
-        self.z0 = self.w0 = 0.0
+        self.z0 = 0.0
+        self.sz = self.si = self.il = 0.0     # this window: sum of depths, of mean impulse, impulse so far
+        self.pv = self.pz = self.pa = self.pj = 0.0   # the last closed window: v_bar, z_bar, A, J
+        self.have_prev = False
         self.started = False
         self.windows = 0
 
@@ -65,22 +84,33 @@ class HeaveIdentifier:
     def offset_n(self) -> float:
         return self.theta[2]
 
-    def update(self, z_m: float, w_m_s: float, applied_n: float) -> bool:
-        """Call once per tick with this tick's depth, velocity estimate and the force about to be applied.
+    def update(self, z_m: float, applied_n: float) -> bool:
+        """Call once per tick with this tick's depth and the force about to be applied over the tick.
 
         Returns True when a window closed and the estimate moved.
         """
+        moved = False
         if not self.started:
-            self.z0, self.w0, self.J, self.count, self.started = z_m, w_m_s, 0.0, 0, True
+            self.z0, self.count, self.started = z_m, 0, True
         elif self.count == self.n:
-            self._rls(w_m_s - self.w0, z_m - self.z0, -self.W, self.J)
-            self.z0, self.w0, self.J, self.count = z_m, w_m_s, 0.0, 0
-            self.J += applied_n * self.T
-            self.count += 1
-            return True
-        self.J += applied_n * self.T
+            n, W = self.n, self.W
+            v_bar = (z_m - self.z0) / W
+            z_bar = (self.sz - 0.5 * self.z0 + 0.5 * z_m) / n          # trapezoid: z is sampled at ticks
+            a = self.si / n
+            if self.have_prev:
+                dv, dz = v_bar - self.pv, z_bar - self.pz
+                if abs(dv) > self.dv_min or abs(dz) > self.dz_min:
+                    self._rls(dv, dz, -W, self.pj + a - self.pa)
+                    moved = True
+            self.pv, self.pz, self.pa, self.pj, self.have_prev = v_bar, z_bar, a, self.il, True
+            self.z0, self.count = z_m, 0
+            self.sz = self.si = self.il = 0.0
+        self.sz += z_m
+        i0 = self.il
+        self.il = i0 + applied_n * self.T
+        self.si += 0.5 * (i0 + self.il)         # the impulse's mean over the tick (it grows linearly)
         self.count += 1
-        return False
+        return moved
 
     def _cap(self, i: int) -> None:
         P = self.P

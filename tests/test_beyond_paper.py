@@ -251,18 +251,46 @@ def test_papers_leaky_design_loses_the_vehicle_on_an_integrating_tank_and_the_ma
 # --- (d) reference/feedforward and identification ----------------------------------------------
 
 def test_identifier_recovers_mass_and_damping_from_applied_force():
-    """Newton over 2 s windows: J = M dw + beta dz - b W.  Excited by a varying thrust, exact states."""
+    """Newton on two consecutive 2 s window means: M dv + beta dz - b W = dI.  Depth only, no velocity."""
     for m_true, b_true in ((50.0, 50.0), (100.0, 5.0)):
         idf = HeaveIdentifier(10.0, 66.0, 15.8)
         vp = VehicleParams(mass_added_kg=m_true - 31.0, damping_n_s_m=b_true, net_buoyancy_kg=0.002)
         plant = HeavePlant(vp, PlantState(depth_m=5.0))
         for i in range(6000):
             u = 3.43 * (1 if math.sin(2 * math.pi * i * 0.1 / 60.0) > 0 else -1) * (i % 7 < 3)
-            idf.update(plant.state.depth_m, plant.state.heave_m_s, u)
+            idf.update(plant.state.depth_m, u)
             plant.advance_inputs(0.1, 0.0, u)
-        assert idf.mass_kg == pytest.approx(m_true, rel=0.05)
-        assert idf.damping_n_s_m == pytest.approx(b_true, rel=0.05)
+        assert idf.mass_kg == pytest.approx(m_true, rel=0.02)
+        assert idf.damping_n_s_m == pytest.approx(b_true, rel=0.02)
         assert idf.offset_n == pytest.approx(-0.002 * 9.81, abs=0.003)    # 2 g light: b = -g nb
+
+
+def _noisy_identification(gate_sigmas: float, seed: int = 5):
+    """The default vehicle through a 2 mm sensor: 10 minutes excited, then 40 minutes of hold."""
+    idf = HeaveIdentifier(10.0, 66.0, 15.8, excite_sigmas=gate_sigmas)
+    plant = HeavePlant(VehicleParams(), PlantState(depth_m=5.0))
+    rng = np.random.default_rng(seed)
+    after_excitation = None
+    for i in range(30000):
+        u = 3.43 * (1 if math.sin(2 * math.pi * i * 0.1 / 60.0) > 0 else -1) * (i % 7 < 3) if i < 6000 else 0.0
+        if i == 6000:
+            after_excitation = (idf.mass_kg, idf.damping_n_s_m)
+        idf.update(plant.state.depth_m + 0.002 * rng.standard_normal(), u)
+        plant.advance_inputs(0.1, 0.0, u)
+    return after_excitation, (idf.mass_kg, idf.damping_n_s_m)
+
+
+def test_identifier_keeps_what_it_learnt_through_a_noisy_hold():
+    """With the sensor's noise, a long hold has nothing to teach: the gate keeps M and beta where the
+    excitation left them (within 10 % of the vehicle's 66 kg, 15.8 N s/m); without it least squares
+    on pure noise drifts towards a lighter, less damped vehicle (to the 20 kg bound, as the study's
+    noisy holds did with the velocity-based regressor).
+    """
+    (m1, b1), (m2, b2) = _noisy_identification(3.0)
+    assert m1 == pytest.approx(66.0, rel=0.1) and b1 == pytest.approx(15.8, rel=0.1)
+    assert m2 == pytest.approx(66.0, rel=0.1) and b2 == pytest.approx(15.8, rel=0.1)
+    _, (m_open, b_open) = _noisy_identification(0.0)
+    assert m_open < 0.8 * 66.0 or b_open < 0.8 * 15.8
 
 
 def test_reference_feedforward_climbs_with_the_minimum_impulse():
