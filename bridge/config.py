@@ -198,6 +198,9 @@ CONTROLLER = Section("controller", (
     Key("damping_schedule", str, "fixed", choices=("fixed", "match"),
         doc="match (needs feedforward = adaptive): add the damping that gives the identified vehicle the "
             "design model's M/beta, at least damping_n_s_m"),
+    Key("pi_schedule", str, "fixed", choices=("fixed", "match"),
+        doc="match (needs feedforward = adaptive): slow the PI to the identified vehicle's M/beta "
+            "(tau_pi x r, k_pi / r^2, r = (M/beta) / (model M/beta) in [1, 3])"),
     Key("depth_filter", str, "none", choices=("none", "model"),
         doc="model: the loop runs on depth filtered through the heave model and the force applied "
             "(a Kalman filter that also estimates the unknown steady force)"),
@@ -232,7 +235,7 @@ ACTUATORS = Section("actuators", (
 
 _PASSED_THROUGH = ("law", "pwm_quantiser", "pwm_sd_leak_s", "ballast_quantiser", "ballast_min_on_s",
                    "ballast_min_off_s", "tank_design", "feedforward", "model_mass_kg", "model_damping_n_s_m",
-                   "ff_filter_s", "damping_n_s_m", "damping_schedule", "depth_filter",
+                   "ff_filter_s", "damping_n_s_m", "damping_schedule", "pi_schedule", "depth_filter",
                    "depth_filter_force_walk_n", "ardusub_pos_p", "ardusub_accel_max_m_s2",
                    "ardusub_speed_max_m_s", "ardusub_vel_p", "ardusub_vel_i", "ardusub_vel_imax",
                    "ardusub_vel_filt_hz", "ardusub_acc_p", "ardusub_acc_i", "ardusub_acc_d", "ardusub_acc_imax",

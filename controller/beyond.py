@@ -76,6 +76,12 @@ damping_schedule = "match" (with feedforward = "adaptive")
     taken away).  Cost: D acts on w_hat, so a noisy sensor's noise reaches
     the thrusters times D.
 
+pi_schedule = "match" (with feedforward = "adaptive")
+    Table 1's PI slowed to the identified vehicle: for r = (M_hat/beta_hat)
+    / (M_m/beta_m) in [1, PI_SLOW_MAX], tau' = r tau_pi and K' = K_pi / r^2,
+    re-designed in closed form when a window moves either by more than
+    5 % (``_schedule_pi`` says why the scheduled D is not enough alone).
+
 depth_filter = "model"
     The loop (PI, reference, D) runs on depth filtered by the Kalman filter
     of controller/estimator.ModelKalman: the heave model (M, beta: the
@@ -107,6 +113,8 @@ from .quantise import quantise_pwm
 from .quantise_memory import BallastQuantiser, SigmaDeltaPWM
 
 MATCH_MAX = 3.0          # damping_schedule = "match" adds at most this many times the model's beta
+PI_SLOW_MAX = 3.0        # pi_schedule = "match" slows the PI by at most this factor
+PI_RETUNE_REL = 0.05     # ... and re-designs it when the factor or the gain moves by more than 5 %
 
 
 def _dc_states(coef: tuple[float, ...], x: float) -> list[float]:
@@ -158,6 +166,8 @@ class AugmentedController(ComplementaryController):
             self._pwm.e = max(-self._pwm.half_step_n, min(self._pwm.half_step_n, old_pwm.e))
         self._damp = p.damping_n_s_m
         self._match = p.damping_schedule == "match"
+        self._pi_match = p.pi_schedule == "match"
+        self._pi_k, self._pi_tau = p.k_pi, p.tau_pi_s
         est = getattr(self, "_est", None)
         self._est = DepthKalman(p.rate_hz, p.estimator_noise_m, p.estimator_jerk_m_s3)
         if est is not None:
@@ -205,6 +215,42 @@ class AugmentedController(ComplementaryController):
             p = self.params
             want = m * p.model_damping_n_s_m / p.model_mass_kg - b
             self._damp = min(max(p.damping_n_s_m, want), MATCH_MAX * p.model_damping_n_s_m)
+        if self._pi_match:
+            self._schedule_pi(m, b)
+
+    def _schedule_pi(self, m: float, b: float) -> None:
+        """The PI for the identified vehicle: Table 1's, slowed to its time constant.
+
+        r = (M/beta) / (M_m/beta_m), at least 1 (a vehicle that coasts no
+        longer than the model keeps Table 1's PI) and at most PI_SLOW_MAX:
+        the PI's zero moves down by r (tau' = r tau_m) and its gain by r^2
+        (K' = K_m / r^2: the proportional gain K tau falls by r, the integral
+        gain K by r^2), so the loop's crossover follows the vehicle's own
+        pole down.  Why: the scheduled D restores the design's M/beta only
+        for motions large enough for the thrusters to act on (below one PWM
+        pulse, about 5 mm/s on 66 kg, the leaky sigma-delta delivers
+        nothing), so for the small motions of a trim the ballast and the PI
+        see the bare vehicle, which at beta 5 left Table 1's PI a limit
+        cycle.  A(s) of eq. (26) is re-discretised in closed form (Tustin, as
+        controller.design.discretise does with scipy: checked in the tests)
+        and re-seated so its next output is unchanged: no bump.  Re-designed
+        only when K or tau moves by more than PI_RETUNE_REL.
+        """
+        p = self.params
+        r = min(max(1.0, (m / b) / (p.model_mass_kg / p.model_damping_n_s_m)), PI_SLOW_MAX)
+        k, tau = p.k_pi / (r * r), p.tau_pi_s * r
+        k0, tau0 = self._pi_k, self._pi_tau
+        if abs(k - k0) <= PI_RETUNE_REL * k0 and abs(tau - tau0) <= PI_RETUNE_REL * tau0:
+            return
+        c, w, a = k * tau, 2.0 * p.rate_hz, p.aw_pole_1_s       # A = K tau (s + 1/tau) / (s + a)
+        b0 = c * (w + 1.0 / tau) / (w + a)
+        b1 = c * (1.0 / tau - w) / (w + a)
+        a1 = (a - w) / (w + a)
+        e = self._last_e
+        a_next = self._a_b0 * e + self._sa
+        self._a_b0, self._a_b1, self._a_a1 = b0, b1, a1
+        self._sa = a_next - b0 * e
+        self._pi_k, self._pi_tau = k, tau
 
     def _set_reference(self, mass_kg: float, damping_n_s_m: float) -> None:
         """Exact (zero-order hold) discretisation of 1/((T1 s + 1)(T2 s + 1)), T1 = M/beta, in floats.
@@ -272,6 +318,8 @@ class AugmentedController(ComplementaryController):
             "model_damping_n_s_m": self._ff_b,
             "model_offset_n": self._idf.offset_n,
             "damping_n_s_m": self._damp,
+            "pi_k_n_m_s": self._pi_k,
+            "pi_tau_s": self._pi_tau,
             "pwm_quantiser": self.params.pwm_quantiser,
             "ballast_quantiser": self.params.ballast_quantiser,
             "tank_design": self.params.tank_design,

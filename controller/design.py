@@ -23,6 +23,7 @@ TANK_DESIGNS = ("leaky", "integrating")
 FEEDFORWARDS = ("none", "model", "adaptive")
 DAMPING_SCHEDULES = ("fixed", "match")
 DEPTH_FILTERS = ("none", "model")
+PI_SCHEDULES = ("fixed", "match")
 
 
 @dataclass(frozen=True)
@@ -106,6 +107,9 @@ class ControllerParams:
       schedules it from the identified vehicle: D = M_hat beta_m / M_m -
       beta_hat (at least ``damping_n_s_m``), which gives the vehicle the
       design model's time constant M/beta and so the PI its designed margin.
+    * ``pi_schedule = "match"`` (with ``adaptive``): for a vehicle that coasts
+      r times longer than the model (M/beta), the PI's zero and crossover
+      move down by r: tau' = r tau_pi_s, K' = k_pi / r^2 (r in [1, 3]).
     * ``depth_filter = "model"``: the loop runs on depth filtered through the
       heave model (identified, with ``adaptive``) and the force applied, a
       Kalman filter with an unknown steady force that wanders at
@@ -147,6 +151,7 @@ class ControllerParams:
     damping_schedule: str = "fixed"       # "match": D from the identified M and beta (gain scheduling)
     depth_filter: str = "none"            # "model": the loop runs on depth filtered through the heave model
     depth_filter_force_walk_n: float = 1e-4   # N/sqrt(s): how fast the unknown force may wander
+    pi_schedule: str = "fixed"            # "match": the PI slowed to the identified vehicle's M/beta
     # ArduSub ALT_HOLD defaults (Sub 4.x, AC_PosControl); SI here, cm inside the law.
     ardusub_pos_p: float = 3.0            # PSC_POSZ_P, 1/s
     ardusub_accel_max_m_s2: float = 1.0   # PILOT_ACCEL_Z 100 cm/s^2
@@ -182,7 +187,8 @@ class ControllerParams:
                 and self.pwm_quantiser == "nearest" and self.ballast_quantiser == "nearest"
                 and self.ballast_min_on_s == 0.0 and self.ballast_min_off_s == 0.0
                 and self.tank_design == "leaky" and self.feedforward == "none" and self.damping_n_s_m == 0.0
-                and self.damping_schedule == "fixed" and self.depth_filter == "none")
+                and self.damping_schedule == "fixed" and self.depth_filter == "none"
+                and self.pi_schedule == "fixed")
 
     @property
     def effective_force_limit_n(self) -> float:
@@ -219,7 +225,7 @@ def check_options(p: ControllerParams) -> None:
     for name, allowed in (("allocation", ALLOCATIONS), ("law", LAWS), ("pwm_quantiser", PWM_QUANTISERS),
                           ("ballast_quantiser", BALLAST_QUANTISERS), ("tank_design", TANK_DESIGNS),
                           ("feedforward", FEEDFORWARDS), ("damping_schedule", DAMPING_SCHEDULES),
-                          ("depth_filter", DEPTH_FILTERS)):
+                          ("depth_filter", DEPTH_FILTERS), ("pi_schedule", PI_SCHEDULES)):
         v = getattr(p, name)
         if v not in allowed:
             raise ValueError(f"{name} {v!r} is not one of {allowed}")
@@ -228,6 +234,8 @@ def check_options(p: ControllerParams) -> None:
             raise ValueError(f"{name} = {getattr(p, name)!r} must be >= 0")
     if not p.depth_filter_force_walk_n > 0.0:
         raise ValueError(f"depth_filter_force_walk_n = {p.depth_filter_force_walk_n!r} must be > 0")
+    if p.pi_schedule == "match" and p.feedforward != "adaptive":
+        raise ValueError("pi_schedule = 'match' schedules from the identified vehicle: it needs feedforward = 'adaptive'")
     if p.damping_schedule == "match" and p.feedforward != "adaptive":
         raise ValueError("damping_schedule = 'match' schedules from the identified vehicle: "
                          "it needs feedforward = 'adaptive'")

@@ -100,8 +100,14 @@ CONTROLLERS["filtered"] = (
     "matched + the loop on depth filtered through the identified heave model (Kalman, force walk 1e-4 N/sqrt(s))",
     {**CONTROLLERS["matched"][1], "depth_filter": "model", "depth_filter_force_walk_n": 1e-4},
     CONTROLLERS["matched"][2])
-RECOMMENDED = "filtered"
-GOAL_CANDIDATES = ("model-ff", "adaptive", "matched", "filtered")
+# And the PI slowed to the identified vehicle's M/beta: the scheduled D acts only above the
+# thrusters' smallest pulse, so for a trim's small motions the PI must suit the bare vehicle.
+CONTROLLERS["scheduled"] = (
+    "filtered + the PI slowed to the identified vehicle's M/beta (tau_pi x r, k_pi / r^2)",
+    {**CONTROLLERS["filtered"][1], "pi_schedule": "match"},
+    CONTROLLERS["filtered"][2])
+RECOMMENDED = "scheduled"
+GOAL_CANDIDATES = ("model-ff", "adaptive", "matched", "filtered", "scheduled")
 
 
 def controller_keys(name: str, tank_model: str) -> dict:
