@@ -93,11 +93,11 @@ depth_filter = "model"
     split sends to the tank (its target moved 0.2-0.3 g and kept the valve
     working 86-89 % of the time with 2 mm of noise), is cut by more than
     half, and the noise above by a factor of 5-100.  The identifier keeps
-    the raw depth and the depth-only filter's rate (its data must not come
-    from the model it estimates); D uses the filter's heave rate.  Cost: a
-    wrong model is believed for about 30 s; a badly identified one (a
-    noisy hold, where the identifier drifts to its lower mass bound) makes
-    the loop worse than without it.  ``error_m`` stays z_d - z as measured.
+    the raw depth (its data must not come from the model it estimates); D
+    uses the filter's heave rate.  Cost: a wrong model is believed for
+    about 30 s, so the filter is only as good as the identification (with
+    the model's nominal values at beta 5 the loop lost every trim).
+    ``error_m`` stays z_d - z as measured.
 
 The step is plain floats and allocates only its result (~3-5 us; the depth filter adds about 1 us).
 """

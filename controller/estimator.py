@@ -95,17 +95,30 @@ class ModelKalman:
     means little of the sensor's noise gets through, and a slow correction
     of a model that is wrong.
 
+    A model that is wrong (a mis-identified vehicle: a noisy, lightly
+    damped one on a short climb) would be believed for tens of seconds.
+    The filter watches its own consistency: the normalised innovation
+    squared r^2 / S, averaged over nis_tau_s, is 1 when the model explains
+    the depth; above nis_max the unknown force's variance is doubled each
+    tick (up to its prior), so d absorbs what the model misses within a
+    few ticks instead of a minute.  With it the worst noisy beta-5 profile
+    of the full study grid went from 2.9 times the paper's RMS to 0.8;
+    the default grid is unchanged.  nis_max = 0 turns it off.
+
     Per tick: correct(y) with the measurement, then predict(u) with the
-    force applied over the coming tick; plain floats, about 40 multiply-adds.
+    force applied over the coming tick; plain floats, about 50 multiply-adds.
     """
 
     def __init__(self, rate_hz: float, mass_kg: float, damping_n_s_m: float, noise_m: float,
-                 force_walk_n: float, force_sd_n: float = 1.0, rate_walk_m_s: float = 0.0):
+                 force_walk_n: float, force_sd_n: float = 1.0, rate_walk_m_s: float = 0.0,
+                 nis_max: float = 4.0, nis_tau_s: float = 5.0):
         self.T = 1.0 / rate_hz
         self.R = noise_m * noise_m
         self.qd = force_walk_n * force_walk_n * self.T
         self.qw = rate_walk_m_s * rate_walk_m_s * self.T
         self.force_sd_n = force_sd_n
+        self.nis_max = nis_max
+        self.nis_lam = math.exp(-self.T / nis_tau_s)
         self.set_model(mass_kg, damping_n_s_m)
         self.reset()
 
@@ -121,6 +134,7 @@ class ModelKalman:
     def reset(self) -> None:
         self.z = self.w = self.d = 0.0
         self.p00 = self.p01 = self.p02 = self.p11 = self.p12 = self.p22 = 0.0
+        self.nis = 1.0
         self.started = False
 
     def correct(self, z_meas: float) -> float:
@@ -131,10 +145,15 @@ class ModelKalman:
             self.p11, self.p12, self.p22 = 0.0, 0.0, self.force_sd_n * self.force_sd_n
             self.started = True
             return z_meas
+        r = z_meas - self.z
+        if self.nis_max > 0.0:
+            inv = 1.0 / (self.p00 + self.R)
+            self.nis = self.nis_lam * self.nis + (1.0 - self.nis_lam) * r * r * inv
+            if self.nis > self.nis_max and self.p22 < self.force_sd_n * self.force_sd_n:
+                self.p22 *= 2.0                  # the model does not explain the depth: let d move
         p00, p01, p02 = self.p00, self.p01, self.p02
         inv = 1.0 / (p00 + self.R)
         k0, k1, k2 = p00 * inv, p01 * inv, p02 * inv
-        r = z_meas - self.z
         self.z += k0 * r
         self.w += k1 * r
         self.d += k2 * r

@@ -33,10 +33,10 @@ def test_step_is_the_exact_discretisation_of_the_heave_model(m_kg, beta):
 
 
 def test_covariance_and_state_follow_the_kalman_recursion():
-    """Forty ticks of correct/predict against the textbook matrix form (numpy)."""
+    """Forty ticks of correct/predict against the textbook matrix form (numpy); consistency check off."""
     rng = np.random.default_rng(7)
     m_kg, beta, R, walk = 66.0, 15.8, 0.002 ** 2, 1e-3
-    kf = ModelKalman(10.0, m_kg, beta, 0.002, walk, force_sd_n=0.5)
+    kf = ModelKalman(10.0, m_kg, beta, 0.002, walk, force_sd_n=0.5, nis_max=0.0)
     F = np.array([[1.0, kf.f_zw, kf.g_z], [0.0, kf.f_ww, kf.g_w], [0.0, 0.0, 1.0]])
     Gv = np.array([kf.g_z, kf.g_w, 0.0])
     Q = np.diag([0.0, 0.0, walk * walk * 0.1])
@@ -115,6 +115,50 @@ def test_option_is_checked_and_retune_keeps_what_the_filter_knows():
     assert (c._mkf.z, c._mkf.w, c._mkf.d, c._mkf.p22) == before
     # the output's error stays the raw z_d - z, not the filtered one
     assert c.step(5.0, 5.5).error_m == pytest.approx(-0.5)
+
+
+def _track_with_a_wrong_model(nis_max):
+    """A 66 kg, beta 5 vehicle climbing 2 m on a thrust schedule; the filter believes 20 kg, beta 2."""
+    vp = VehicleParams(mass_added_kg=35.0, damping_n_s_m=5.0)
+    plant = HeavePlant(vp, PlantState(depth_m=5.0))
+    kf = ModelKalman(10.0, 20.0, 2.0, 0.002, 1e-4, nis_max=nis_max)
+    rng = np.random.default_rng(11)
+    err, nis = [], []
+    for i in range(1500):
+        z = plant.state.depth_m
+        zf = kf.correct(z + 0.002 * rng.standard_normal())
+        err.append(abs(zf - z))
+        nis.append(kf.nis)
+        u = -3.43 if (i // 50) % 3 == 0 else 0.0
+        kf.predict(u)
+        plant.advance_inputs(0.1, 0.0, u)
+    return np.array(err), np.array(nis)
+
+
+def test_an_inconsistent_model_lets_the_unknown_force_move():
+    """The consistency check (normalised innovation squared over 5 s above 4) doubles the unknown
+    force's variance while the model does not explain the depth: the filtered depth then stays
+    4 mm from the truth on average (when written) where, with the check off, the wrong model is
+    believed and the estimate is 0.32 m off.  With the right model the check stays quiet (NIS
+    near 1).
+    """
+    err_on, nis_on = _track_with_a_wrong_model(4.0)
+    err_off, _ = _track_with_a_wrong_model(0.0)
+    assert np.max(nis_on) > 4.0
+    assert np.mean(err_on) < 0.5 * np.mean(err_off)
+    vp = VehicleParams(quadratic_drag=False)
+    plant = HeavePlant(vp, PlantState(depth_m=5.0))
+    kf = ModelKalman(10.0, 66.0, 15.8, 0.002, 1e-4)
+    rng = np.random.default_rng(2)
+    late = []
+    for i in range(6000):
+        kf.correct(plant.state.depth_m + 0.002 * rng.standard_normal())
+        u = 3.43 if i % 300 < 10 else 0.0
+        kf.predict(u)
+        plant.advance_inputs(0.1, 0.0, u)
+        if i > 600:
+            late.append(kf.nis)
+    assert 0.5 < np.mean(late) < 2.0 and np.max(late) < 4.0
 
 
 @pytest.mark.parametrize("tank", ["integrating", "leaky"])

@@ -67,12 +67,13 @@ def test_refused_without_the_identifier():
     assert not TABLE1.with_(pi_schedule="match", feedforward="adaptive").is_paper
 
 
-@pytest.mark.parametrize("cell", [Cell("trim", 66.0, 5.0, "leaky", 0.005, -0.005),
+@pytest.mark.parametrize("cell", [Cell("trim", 50.0, 5.0, "leaky", 0.005, -0.005),
                                   Cell("trim", 66.0, 5.0, "integrating", 0.005, 0.005, 0.002, 0.2)])
 def test_a_lightly_damped_vehicle_trims_with_the_pi_scheduled(cell):
-    """beta = 5: with only D scheduled ('filtered') the thrusters keep a limit cycle of 12-16 mN that
-    the tank cannot settle (measured on the 2026-12-14 grid); with the PI slowed as well the vehicle
-    settles within 2 cm, the thrusters rest and the valve rests as much as the tank allows.
+    """beta = 5: with only D scheduled ('filtered') the thrusters keep feeding a limit cycle that the
+    tank cannot settle (11-18 mN in these two cells on the 2026-12-14 grid); with the PI slowed as
+    well the vehicle settles within 2 cm, the thrusters rest and the valve rests as much as the
+    tank allows.
     """
     filtered, _ = simulate("filtered", cell)
     scheduled, _ = simulate("scheduled", cell)
