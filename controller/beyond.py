@@ -178,7 +178,7 @@ class AugmentedController(ComplementaryController):
             self._mkf = ModelKalman(p.rate_hz, p.model_mass_kg, p.model_damping_n_s_m, p.estimator_noise_m,
                                     p.depth_filter_force_walk_n)
             if mkf is not None:                              # retune: keep what it knows
-                for k in ("z", "w", "d", "p00", "p01", "p02", "p11", "p12", "p22", "started"):
+                for k in ("z", "w", "d", "p00", "p01", "p02", "p11", "p12", "p22", "nis", "started"):
                     setattr(self._mkf, k, getattr(mkf, k))
         self._rf = [1.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0]
         self._ff = p.feedforward in ("model", "adaptive")

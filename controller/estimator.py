@@ -102,8 +102,10 @@ class ModelKalman:
     the depth; above nis_max the unknown force's variance is doubled each
     tick (up to its prior), so d absorbs what the model misses within a
     few ticks instead of a minute.  With it the worst noisy beta-5 profile
-    of the full study grid went from 2.9 times the paper's RMS to 0.8;
-    the default grid is unchanged.  nis_max = 0 turns it off.
+    of the full study grid went from 2.9 times the paper's RMS to 0.8
+    (``scheduled``; its default-grid counts are unchanged).  Doubling a
+    diagonal variance adds a positive semi-definite matrix, so P stays a
+    covariance.  nis_max = 0 turns it off.
 
     Per tick: correct(y) with the measurement, then predict(u) with the
     force applied over the coming tick; plain floats, about 50 multiply-adds.
