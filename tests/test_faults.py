@@ -137,14 +137,41 @@ def episodes(mask):
     return int(np.sum(m[1:] & ~m[:-1]))
 
 
+def _overruns_wall_s(tr, started):
+    """Monotonic times of the skipped ticks, from a second after the last daemon started."""
+    after = tr["tx_mono_s"] > started + 1.0
+    t, mono = tr["t_s"][after], tr["tx_mono_s"][after]
+    return mono[1:][np.diff(t) > 1.5 / RATE_HZ]                    # a skipped tick: an overrun
+
+
+def _own_overruns(mine, others, window_s=0.2, shared_by=3):
+    """The overruns of one daemon that fewer than shared_by of the others had within window_s."""
+    return [float(w) for w in mine if sum(bool(np.any(np.abs(o - w) < window_s)) for o in others) < shared_by]
+
+
+def test_a_lone_overrun_is_told_from_a_machine_stall():
+    others = [np.array([10.0, 30.05]), np.array([10.1]), np.array([9.95, 50.0]), np.array([]), np.array([10.02]),
+              np.array([70.0])]
+    assert _own_overruns(np.array([10.0]), others) == []             # four daemons at once: the machine
+    assert _own_overruns(np.array([30.0]), others) == [30.0]         # one other only: this loop's own
+    assert _own_overruns(np.array([10.0, 50.0]), others) == [50.0]
+
+
 @pytest.mark.parametrize("name", list(CASES))
 def test_loop_stays_on_time(runs, name):
     sent, tr, stats, started = load(runs, name)
     # Fourteen processes importing numpy and scipy at once may make the first
     # daemons late while they start; judged from a second after the last one did.
     after = tr["tx_mono_s"] > started + 1.0
-    skipped = np.diff(tr["t_s"][after]) > 1.5 / RATE_HZ            # a skipped tick: an overrun
-    assert not np.any(skipped), f"{int(np.sum(skipped))} overruns; whole run: {stats['overruns']}"
+    # No overrun of this daemon's own.  The seven daemons share one monotonic clock: an overrun
+    # that at least three of the other six also had within 0.2 s is the machine stalling all of
+    # them at once (two cores, fourteen processes, a VM), not this loop; CI saw exactly that,
+    # five of the seven overrunning once at the same instant.  One seen alone fails the test.
+    mine = _overruns_wall_s(tr, started)
+    others = [_overruns_wall_s(load(runs, n)[1], started) for n in CASES if n != name]
+    own = _own_overruns(mine, others)
+    assert not own, f"{len(own)} overruns of this daemon alone (of {len(mine)}); whole run: {stats['overruns']}"
+    assert len(mine) <= 2, f"{len(mine)} overruns, even if shared: the machine stalled too often to judge"
     late_wall_ms = tr["lateness_s"][after] / SPEEDUP * 1e3
     # On time, in wall milliseconds: the median within half a millisecond of the
     # deadline and the 99th percentile within 10 ms, a quarter of the 40 ms wall
