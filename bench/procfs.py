@@ -82,4 +82,3 @@ def pss_kb(pid: int) -> int | None:
     """Proportional set size: RSS with each shared page (the interpreter, numpy's and scipy's
     libraries) divided among the processes sharing it, from /proc/PID/smaps_rollup."""
     return _kb_field(f"/proc/{pid}/smaps_rollup", "Pss:")
-    return None

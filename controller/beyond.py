@@ -178,8 +178,7 @@ class AugmentedController(ComplementaryController):
             self._mkf = ModelKalman(p.rate_hz, p.model_mass_kg, p.model_damping_n_s_m, p.estimator_noise_m,
                                     p.depth_filter_force_walk_n)
             if mkf is not None:                              # retune: keep what it knows
-                for k in ("z", "w", "d", "p00", "p01", "p02", "p11", "p12", "p22", "nis", "started"):
-                    setattr(self._mkf, k, getattr(mkf, k))
+                self._mkf.carry_state(mkf)
         self._rf = [1.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0]
         self._ff = p.feedforward in ("model", "adaptive")
         self._adapt = p.feedforward == "adaptive"
@@ -367,11 +366,10 @@ class AugmentedController(ComplementaryController):
             self._r2 = a21 * r1 + a22 * r2 + b2 * zd
         else:
             dr = 0.0
-        if self._damp != 0.0 or self._adapt:
-            est = self._est
-            est.update(z_raw)
-            if self._damp != 0.0:
-                uff += self._damp * (dr - (est.w if mkf is None else mkf.w))
+        if mkf is None and (self._damp != 0.0 or self._match):
+            self._est.update(z_raw)                  # kept warm while D may be scheduled on later
+        if self._damp != 0.0:
+            uff += self._damp * (dr - (self._est.w if mkf is None else mkf.w))
         self._u_ff = uff
         sa, sb = self._sa, self._sb
         a_out = self._a_b0 * e + sa

@@ -112,12 +112,10 @@ class ModelKalman:
     """
 
     def __init__(self, rate_hz: float, mass_kg: float, damping_n_s_m: float, noise_m: float,
-                 force_walk_n: float, force_sd_n: float = 1.0, rate_walk_m_s: float = 0.0,
-                 nis_max: float = 4.0, nis_tau_s: float = 5.0):
+                 force_walk_n: float, force_sd_n: float = 1.0, nis_max: float = 4.0, nis_tau_s: float = 5.0):
         self.T = 1.0 / rate_hz
         self.R = noise_m * noise_m
         self.qd = force_walk_n * force_walk_n * self.T
-        self.qw = rate_walk_m_s * rate_walk_m_s * self.T
         self.force_sd_n = force_sd_n
         self.nis_max = nis_max
         self.nis_lam = math.exp(-self.T / nis_tau_s)
@@ -139,6 +137,11 @@ class ModelKalman:
         self.nis = 1.0
         self.started = False
 
+    def carry_state(self, other: "ModelKalman") -> None:
+        """Take over another filter's estimate, covariance and consistency average (a retune)."""
+        for k in ("z", "w", "d", "p00", "p01", "p02", "p11", "p12", "p22", "nis", "started"):
+            setattr(self, k, getattr(other, k))
+
     def correct(self, z_meas: float) -> float:
         """Fold in one depth sample; returns the filtered depth."""
         if not self.started:
@@ -148,13 +151,12 @@ class ModelKalman:
             self.started = True
             return z_meas
         r = z_meas - self.z
+        p00, p01, p02 = self.p00, self.p01, self.p02
+        inv = 1.0 / (p00 + self.R)
         if self.nis_max > 0.0:
-            inv = 1.0 / (self.p00 + self.R)
             self.nis = self.nis_lam * self.nis + (1.0 - self.nis_lam) * r * r * inv
             if self.nis > self.nis_max and self.p22 < self.force_sd_n * self.force_sd_n:
                 self.p22 *= 2.0                  # the model does not explain the depth: let d move
-        p00, p01, p02 = self.p00, self.p01, self.p02
-        inv = 1.0 / (p00 + self.R)
         k0, k1, k2 = p00 * inv, p01 * inv, p02 * inv
         self.z += k0 * r
         self.w += k1 * r
@@ -183,6 +185,6 @@ class ModelKalman:
         self.p00 = r00 + a * r01 + gz * r02
         self.p01 = c * r01 + gw * r02
         self.p02 = r02
-        self.p11 = c * r11 + gw * r12 + self.qw
+        self.p11 = c * r11 + gw * r12
         self.p12 = r12
         self.p22 = p22 + self.qd

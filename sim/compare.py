@@ -98,7 +98,7 @@ CONTROLLERS: dict[str, tuple[str, dict, bool | dict]] = {
 # sensor's noise inside the loop's bandwidth no longer drives the valve (controller/estimator.py).
 CONTROLLERS["filtered"] = (
     "matched + the loop on depth filtered through the identified heave model (Kalman, force walk 1e-4 N/sqrt(s))",
-    {**CONTROLLERS["matched"][1], "depth_filter": "model", "depth_filter_force_walk_n": 1e-4},
+    {**CONTROLLERS["matched"][1], "depth_filter": "model"},       # force walk: the default, 1e-4
     CONTROLLERS["matched"][2])
 # And the PI slowed to the identified vehicle's M/beta: the scheduled D acts only above the
 # thrusters' smallest pulse, so for a trim's small motions the PI must suit the bare vehicle.
