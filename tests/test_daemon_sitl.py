@@ -295,8 +295,12 @@ def test_sigint_also_exits_zero_with_neutral(procs, tmp_path):
 def test_depth_sources_and_servo_ballast(procs, tmp_path, source):
     port = sitl.free_udp_port()
     procs.vehicle(port, "--initial-depth", "3", "--speedup", "10")
+    # The start-up grace is simulated time: the default 10 s is 1 s of wall time at 10x, and the
+    # vehicle, started at the same moment, once took longer than that to import on a loaded
+    # machine (its first sample came after the grace, so the trace began in failsafe).  30 s
+    # (3 s of wall time) waits for it; from its first sample on, no failsafe is allowed.
     cfg = bridge_cfg(tmp_path, port, depth={"source": source}, ballast={"method": "servo"},
-                     setpoint={"source": "fixed", "depth_m": 4.0})
+                     setpoint={"source": "fixed", "depth_m": 4.0}, failsafe={"startup_timeout_s": 30.0})
     b = procs.bridge(cfg, "--speedup", "10", "--duration", "60")
     assert wait_exit(b, 15) == 0, procs.log("bridge")
     tr = sitl.from_first_sample(sitl.read_trace(tmp_path / "bridge.csv"))
