@@ -107,24 +107,28 @@ def _first(arr, pred):
 
 def test_depth_dropout_enters_failsafe_within_timeout_and_recovers(procs, tmp_path, mav_client):
     port, gport = sitl.free_udp_port(), sitl.free_udp_port()
-    procs.vehicle(port, "--initial-depth", "5", "--speedup", "5", "--fault", "depth-dropout:6:11")
+    # The window is in the vehicle's time, so the vehicle starts once the daemon ticks (see
+    # test_heartbeat_loss_failsafe): the daemon is flying when the dropout comes.
     cfg = bridge_cfg(tmp_path, port, setpoint={"source": "fixed", "depth_m": 5.0},
                      mavlink={"gcs_endpoint": f"udpin:127.0.0.1:{gport}"},
-                     failsafe={"recovery_s": 2.0})
-    b = procs.bridge(cfg, "--speedup", "5", "--duration", "25")
+                     failsafe={"recovery_s": 2.0, "startup_timeout_s": 60.0})
+    b = procs.bridge(cfg, "--speedup", "5", "--duration", "40")
+    assert sitl.wait_for(lambda: "depth-bridge:" in procs.log("bridge"), 20), procs.log("bridge")
+    procs.vehicle(port, "--initial-depth", "5", "--speedup", "5", "--fault", "depth-dropout:10:15")
     gcs = mav_client(f"udpout:127.0.0.1:{gport}")
     texts = []
-    end = time.monotonic() + 15
+    end = time.monotonic() + 25
     while b.poll() is None and time.monotonic() < end:
         gcs.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
         m = gcs.recv_match(type="STATUSTEXT", blocking=True, timeout=0.2)
         if m is not None:
             texts.append(m.text)
     assert wait_exit(b, 10) == 0, procs.log("bridge")
-    tr = sitl.read_trace(tmp_path / "bridge.csv")
+    tr = sitl.from_first_sample(sitl.read_trace(tmp_path / "bridge.csv"))
     fs = tr["failsafe"]
     enter = _first(fs, lambda a: a == 3)
     assert enter is not None, "no failsafe during the dropout"
+    assert tr["t_s"][enter] - tr["t_s"][0] > 9.0 and not fs[:enter].any()       # flying until the dropout
     # Entered on the first tick whose sample is older than the 1 s timeout.
     assert 1.0 < tr["sample_age_s"][enter] <= 1.0 + 0.25
     assert tr["sample_age_s"][enter - 1] <= 1.0
@@ -141,19 +145,42 @@ def test_depth_dropout_enters_failsafe_within_timeout_and_recovers(procs, tmp_pa
     assert "failsafe entered: depth_stale" in procs.log("bridge")
 
 
+def _runs(mask):
+    """(start, length) of each run of True in a boolean array."""
+    d = np.diff(np.concatenate(([0], mask.astype(np.int8), [0])))
+    starts, ends = np.flatnonzero(d == 1), np.flatnonzero(d == -1)
+    return list(zip(starts.tolist(), (ends - starts).tolist()))
+
+
 def test_heartbeat_loss_failsafe(procs, tmp_path):
+    """Heartbeats stop for 10 s of vehicle time: neutral commands from timeout to recovery.
+
+    The fault window counts from the vehicle's start, so the daemon is started first
+    and the vehicle only once the daemon is ticking: the daemon then hears the vehicle's
+    first heartbeats (at 1, 2, ... 9 s) before the loss wherever the machine's load puts
+    the vehicle's start.  The start-up grace is long enough that waiting for the vehicle
+    is never a failsafe of its own.
+    """
     port = sitl.free_udp_port()
-    procs.vehicle(port, "--initial-depth", "5", "--speedup", "5", "--fault", "heartbeat-loss:4:14")
     cfg = bridge_cfg(tmp_path, port, setpoint={"source": "fixed", "depth_m": 6.0},
-                     failsafe={"heartbeat_action": "neutral", "recovery_s": 1.0})
-    b = procs.bridge(cfg, "--speedup", "5", "--duration", "25")
-    assert wait_exit(b, 15) == 0, procs.log("bridge")
-    tr = sitl.read_trace(tmp_path / "bridge.csv")
+                     failsafe={"heartbeat_action": "neutral", "recovery_s": 1.0, "startup_timeout_s": 60.0})
+    b = procs.bridge(cfg, "--speedup", "5", "--duration", "45")
+    assert sitl.wait_for(lambda: "depth-bridge:" in procs.log("bridge"), 20), procs.log("bridge")
+    procs.vehicle(port, "--initial-depth", "5", "--speedup", "5", "--fault", "heartbeat-loss:10:20")
+    assert wait_exit(b, 30) == 0, procs.log("bridge")
+    tr = sitl.from_first_sample(sitl.read_trace(tmp_path / "bridge.csv"))
+    assert len(tr["t_s"]) > 250, "the vehicle started too late to see the loss and the recovery"
     on = tr["failsafe"] == 2
-    assert on.any(), procs.log("bridge")
+    runs = _runs(on)
+    assert len(runs) == 1, (runs, procs.log("bridge"))
+    start, n = runs[0]
+    # In control before the loss: at least the 9 s of heartbeats before it, less the 3 s timeout ahead.
+    assert start * 0.1 >= 8.0 and not tr["failsafe"][:start].any()
     assert np.all(tr["pwm_cmd"][on] == 0) and np.all(tr["ballast_cmd"][on] == 0)
-    # Heartbeats stop for 10 s; with a 3 s timeout the failsafe lasts about 7 s + 1 s recovery.
-    assert 5.0 <= on.sum() * 0.1 <= 10.0
+    # The last heartbeat is at 9 s: entered past the 3 s timeout (12 s); the next is at 20 s
+    # and the failsafe clears after 1 s of recovery (21 s): 9 s, within a tick or two of
+    # sample and heartbeat timing either end.
+    assert 8.5 <= n * 0.1 <= 9.5, n
     assert tr["failsafe"][-1] == 0
     log = procs.log("bridge")
     assert "failsafe entered: heartbeat_lost" in log and "failsafe cleared: heartbeat_lost" in log
