@@ -110,11 +110,15 @@ def test_paper_neutral_over_can_matches_the_offline_figures(tmp_path):
     segment's RMS by up to 40 % over CAN and over MAVLink alike (measured: total
     RMS 0.84-1.05 of offline over CAN, 0.86-0.92 over MAVLink, ramp 0.98-1.00).
     At 30x one mission second is 33 ms of wall time, so the depth timeout is
-    2 s here: this test is about the figures, the failsafe tests are elsewhere.
+    5 s here and the heartbeat's 10 s (167 and 333 ms of wall time; with 2 s,
+    67 ms, a full suite on this 2-core VM once had some ticks in failsafe,
+    which 3 runs of the test alone never did): this test is about the
+    figures, the failsafe tests are elsewhere.
     """
     vp, cp = load_vehicle()
     port = sitl.free_tcp_port()
-    extra = {"mavlink": {"endpoint": ""}, "depth": {"source": "CAN", "timeout_s": 2.0},
+    extra = {"mavlink": {"endpoint": ""}, "depth": {"source": "CAN", "timeout_s": 5.0},
+             "failsafe": {"heartbeat_timeout_s": 10.0},
              "outputs": {"actuators": "can"}, "can": {"port": port}}
     trace, summary, (brc, vrc) = fly(tmp_path, "paper-neutral", speedup=30.0, quiet=True, extra_bridge=extra,
                                      vehicle_args=["--can", "--can-hub", str(port)])
