@@ -147,6 +147,37 @@ def bench_step(opts) -> dict:
     }
 
 
+def bench_step_options(opts) -> dict:
+    """The step of the study's option sets on the paper's profile, timed batch by batch in turn."""
+    from controller import make_controller
+    from controller.profiles import paper_profile
+    from sim.compare import controller_params
+    batch, n_batches = opts.step_batch, max(30, opts.step_batches // 5)
+    sets = (("paper", 0.0), ("scheduled", 0.0), ("preview", 0.0), ("preview", 0.2))
+    # a climb: the setpoint moves, the feedforward and the identifier work (not a constant)
+    zs = [paper_profile(100.0 + 0.1 * i) + 0.01 for i in range(batch)]
+    fns, labels = [], []
+    for name, delay in sets:
+        ctrl = make_controller(controller_params(name, "leaky", sensor_delay_s=delay))
+        step, lead = ctrl.step, ctrl.preview_s
+
+        def run(step=step, lead=lead):
+            for i, z in enumerate(zs):
+                t = 100.0 + 0.1 * i
+                step(paper_profile(t), z, paper_profile(t + lead))
+        run()
+        fns.append(run)
+        labels.append(name + (f", sensor delay {delay:g} s" if delay else ""))
+    times = _batches_ns(fns, n_batches)
+    med = [statistics.median(t) / batch / 1e3 for t in times]
+    out = {"batch_calls": batch, "batches": n_batches,
+           "median_us": dict(zip(labels, med)), "rows": []}
+    for lab, m in zip(labels, med):
+        out["rows"].append((f"step() median, {lab}", f"{m:.2f}", "us/call",
+                            f"{m / med[0]:.2f} x paper; {n_batches} batches of {batch}, in turn"))
+    return out
+
+
 # --- 2. the paper's 300 s run end to end --------------------------------------------
 
 def _time_runs(name: str, repeats: int, duration_s: float | None = None) -> tuple[list[float], object]:
@@ -199,6 +230,7 @@ def bench_mission_24h(opts) -> dict:
 
 BENCHMARKS: dict[str, Callable[[argparse.Namespace], dict]] = {
     "step": bench_step,
+    "step-options": bench_step_options,
     "tick": bench_tick,
     "paper-neutral": bench_paper_neutral,
     "mission-24h": bench_mission_24h,

@@ -201,11 +201,18 @@ CONTROLLER = Section("controller", (
     Key("pi_schedule", str, "fixed", choices=("fixed", "match"),
         doc="match (needs feedforward = adaptive): slow the PI to the identified vehicle's M/beta "
             "(tau_pi x r, k_pi / r^2, r = (M/beta) / (model M/beta) in [1, 3])"),
+    Key("preview", str, "none", choices=("none", "setpoint"),
+        doc="setpoint (needs feedforward = model or adaptive): drive the reference by the planned setpoint "
+            "(source = profile or paper) its own lag ahead; a live setpoint has no future and is used as is"),
     Key("depth_filter", str, "none", choices=("none", "model"),
         doc="model: the loop runs on depth filtered through the heave model and the force applied "
             "(a Kalman filter that also estimates the unknown steady force)"),
     Key("depth_filter_force_walk_n", float, 1e-4, 1e-9, 100.0,
         doc="how fast the depth filter lets the unknown force wander, N/sqrt(s)"),
+    Key("depth_delay_s", float, 0.0, 0.0, 2.0,
+        doc="the depth sensor's own delay, s (needs depth_filter = model): the filter runs that far "
+            "behind and predicts to now with the forces applied since; the identifier pairs each depth "
+            "with the force of its time"),
     Key("ardusub_pos_p", float, 3.0, 0.0, 100.0, doc="PSC_POSZ_P, 1/s"),
     Key("ardusub_accel_max_m_s2", float, 1.0, 0.0, 100.0, doc="PILOT_ACCEL_Z (100 cm/s^2)"),
     Key("ardusub_speed_max_m_s", float, 5.0, 0.01, 100.0, doc="PILOT_SPEED_UP/DN (500 cm/s)"),
@@ -235,8 +242,8 @@ ACTUATORS = Section("actuators", (
 
 _PASSED_THROUGH = ("law", "pwm_quantiser", "pwm_sd_leak_s", "ballast_quantiser", "ballast_min_on_s",
                    "ballast_min_off_s", "tank_design", "feedforward", "model_mass_kg", "model_damping_n_s_m",
-                   "ff_filter_s", "damping_n_s_m", "damping_schedule", "pi_schedule", "depth_filter",
-                   "depth_filter_force_walk_n", "ardusub_pos_p", "ardusub_accel_max_m_s2",
+                   "ff_filter_s", "damping_n_s_m", "damping_schedule", "pi_schedule", "preview",
+                   "depth_filter", "depth_filter_force_walk_n", "depth_delay_s", "ardusub_pos_p", "ardusub_accel_max_m_s2",
                    "ardusub_speed_max_m_s", "ardusub_vel_p", "ardusub_vel_i", "ardusub_vel_imax",
                    "ardusub_vel_filt_hz", "ardusub_acc_p", "ardusub_acc_i", "ardusub_acc_d", "ardusub_acc_imax",
                    "ardusub_acc_filt_hz", "ardusub_thr_filt_hz", "estimator_noise_m", "estimator_jerk_m_s3")

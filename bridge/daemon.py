@@ -407,7 +407,8 @@ class Daemon:
         if self.mission_t0 is None and usable:
             self.mission_t0 = t_s
             log.info("first valid depth sample: %.2f m; the setpoint profile starts now", sample.depth_m)
-        zd = self.setpoint(0.0 if self.mission_t0 is None else t_s - self.mission_t0)
+        t_mission = 0.0 if self.mission_t0 is None else t_s - self.mission_t0
+        zd = self.setpoint(t_mission)
         self.last_setpoint_m = zd
         if not usable:
             self.stale_ticks += 1
@@ -419,7 +420,9 @@ class Daemon:
             out = None
             self.ctrl.reset()                 # no integrator wound up while not in control
         else:
-            out = self.ctrl.step(zd, sample.depth_m)
+            lead = self.ctrl.preview_s         # a controller that looks ahead along a planned setpoint
+            ahead = self.setpoint.ahead(t_mission, lead) if lead else None
+            out = self.ctrl.step(zd, sample.depth_m, ahead)
             ballast, pwm = out.ballast_cmd, out.pwm_cmd
         self.last_out = out
         self._send(ballast, pwm, t_s)

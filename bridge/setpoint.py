@@ -61,3 +61,14 @@ class Setpoint:
         if self.external_m is not None:
             return self.external_m
         return self.clamp(self._f(t_s))
+
+    def ahead(self, t_s: float, lead_s: float) -> float | None:
+        """The setpoint planned for t + lead, or None where nothing is planned.
+
+        A profile (or the paper's) is known ahead; a fixed setpoint is too (it
+        stays).  A setpoint set from outside (MAVLink, Zenoh) has no future:
+        None, and a controller that looks ahead uses the current one.
+        """
+        if self.external_m is not None:
+            return None
+        return self.clamp(self._f(t_s + lead_s))

@@ -176,7 +176,9 @@ class ArduSubDepthController:
         self._iv = max(-self._vel_imax, min(self._vel_imax, self._iv))
 
     # -- the hot path ---------------------------------------------------------------
-    def step(self, depth_setpoint_m: float, depth_m: float) -> ControlOutput:
+    preview_s = 0.0          # ArduSub's depth hold does not look ahead
+
+    def step(self, depth_setpoint_m: float, depth_m: float, setpoint_ahead_m: float | None = None) -> ControlOutput:
         e = depth_setpoint_m - depth_m
         if e - e != 0.0:
             return ControlOutput(e, 0.0, 0.0, 0.0, 0, 0, True)

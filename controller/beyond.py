@@ -82,6 +82,33 @@ pi_schedule = "match" (with feedforward = "adaptive")
     re-designed in closed form when a window moves either by more than
     5 % (``_schedule_pi`` says why the scheduled D is not enough alone).
 
+preview = "setpoint" (with feedforward = "model" or "adaptive")
+    On a planned profile the caller knows the setpoint ahead; the step is
+    given z_d(t + L), L = T1 + T2 + T/2 (``preview_s``; T/2 for the hold
+    of z_d over the tick), and the reference is driven by it instead of
+    z_d(t).  Along a ramp of speed v the reference then has no lag (the
+    filter's v (T1 + T2 + T/2) is taken back by the lead);
+    at the ramp's end it starts to coast T1 + T2 early and glides in along
+    exp(-t/T1).  Since T1 = M/beta, the feedforward along it is beta times
+    the (led) setpoint's rate, so it never brakes and its impulse is beta
+    times the distance.  So the cap on T1 that ``adaptive`` needs without a
+    preview (it pays for the tracking with a braking thrust) is lifted to
+    PREVIEW_T1_MAX_S.  A live setpoint (from MAVLink or Zenoh) has no
+    future: the caller passes nothing and the step uses z_d(t), which for a
+    constant setpoint is the same thing.
+
+depth_delay_s (with depth_filter = "model")
+    A sensor that reports depth L = round(depth_delay_s x rate) ticks late
+    (the study's noisy sensor: 0.2 s) puts that lag inside the loop and
+    skews the identification (each depth paired with a force L ticks
+    younger reads M as M + beta tau).  It was what still cost the noisy
+    profiles their impulse: the 10 of the full grid that failed all passed
+    with the noise alone, and 6 with the delay alone.  The
+    model filter then runs L ticks behind, where the sample is, predicting
+    with the force of that tick; its estimate is brought to now through the
+    L forces applied since (ModelKalman.ahead), and that is the depth and
+    heave rate the loop uses.  The identifier gets the same delayed force.
+
 depth_filter = "model"
     The loop (PI, reference, D) runs on depth filtered by the Kalman filter
     of controller/estimator.ModelKalman: the heave model (M, beta: the
@@ -115,6 +142,7 @@ from .quantise_memory import BallastQuantiser, SigmaDeltaPWM
 MATCH_MAX = 3.0          # damping_schedule = "match" adds at most this many times the model's beta
 PI_SLOW_MAX = 3.0        # pi_schedule = "match" slows the PI by at most this factor
 PI_RETUNE_REL = 0.05     # ... and re-designs it when the factor or the gain moves by more than 5 %
+PREVIEW_T1_MAX_S = 30.0  # preview = "setpoint": the reference's coasting time constant at most this
 
 
 def _dc_states(coef: tuple[float, ...], x: float) -> list[float]:
@@ -174,12 +202,20 @@ class AugmentedController(ComplementaryController):
             self._est.z, self._est.w, self._est.a, self._est.started = est.z, est.w, est.a, est.started
         mkf = getattr(self, "_mkf", None)
         self._mkf = None
+        self._lag = int(round(p.depth_delay_s * p.rate_hz))
+        old_past = getattr(self, "_past", None)
+        self._past = [0.0] * self._lag                      # the forces of the last lag ticks, oldest first
+        if old_past is not None and len(old_past) == self._lag:
+            self._past[:] = old_past
         if p.depth_filter == "model":
             self._mkf = ModelKalman(p.rate_hz, p.model_mass_kg, p.model_damping_n_s_m, p.estimator_noise_m,
                                     p.depth_filter_force_walk_n)
             if mkf is not None:                              # retune: keep what it knows
                 self._mkf.carry_state(mkf)
         self._rf = [1.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0]
+        self._rate = p.rate_hz
+        self._preview = p.preview == "setpoint"
+        self.preview_s = 0.0
         self._ff = p.feedforward in ("model", "adaptive")
         self._adapt = p.feedforward == "adaptive"
         self._ff_m, self._ff_b = p.model_mass_kg, p.model_damping_n_s_m
@@ -192,7 +228,8 @@ class AugmentedController(ComplementaryController):
         self._idf = HeaveIdentifier(p.rate_hz, p.model_mass_kg, p.model_damping_n_s_m,
                                     depth_noise_m=p.estimator_noise_m)
         if idf is not None and self._adapt:                 # retune: keep what was learnt
-            self._idf.theta, self._idf.P = idf.theta, idf.P
+            self._idf.theta, self._idf.P, self._idf.n_used = idf.theta, idf.P, idf.n_used
+            self._idf._compensate()
             self._adapt_reference()
 
     def _adapt_reference(self) -> None:
@@ -202,14 +239,20 @@ class AugmentedController(ComplementaryController):
         coasts far (beta 5, M 100: T1 = 20 s, a 0.8 m lag on the paper's
         ramp); capping T1 at the nominal model's M/beta keeps the tracking of
         the design and pays for it with a braking thrust at the end of a climb.
+        With a preview the lag is led away, so T1 is capped only at
+        PREVIEW_T1_MAX_S (the preview horizon).
         """
         idf = self._idf
         m, b = idf.mass_kg, idf.damping_n_s_m
-        t_cap = self.params.model_mass_kg / self.params.model_damping_n_s_m
+        t_model = self.params.model_mass_kg / self.params.model_damping_n_s_m
         self._ff_m, self._ff_b = m, b
         if self._mkf is not None:
             self._mkf.set_model(m, b)
-        self._set_reference(m, b) if m / b <= t_cap else self._set_reference(t_cap * b, b)
+        if self._preview:
+            t1 = min(max(m / b, t_model), PREVIEW_T1_MAX_S)
+        else:
+            t1 = min(m / b, t_model)
+        self._set_reference(t1 * b, b)
         if self._match:
             p = self.params
             want = m * p.model_damping_n_s_m / p.model_mass_kg - b
@@ -270,6 +313,8 @@ class AugmentedController(ComplementaryController):
             b2 = 1.0 - ea - c * T * ea
         rf = self._rf                    # in place: called from the step when the estimate moves
         rf[0], rf[1], rf[2], rf[3], rf[4], rf[5], rf[6], rf[7] = ea, 0.0, a21, ec, 1.0 - ea, b2, a, c
+        if self._preview:
+            self.preview_s = 1.0 / a + 1.0 / c + 0.5 * T     # the hold of z_d lags it half a tick more
 
     def reset(self) -> None:
         """At rest with the tank holding tank_initial_kg (all zeros for an empty tank)."""
@@ -289,6 +334,7 @@ class AugmentedController(ComplementaryController):
             self._last_uc = uc0
         self._ballast.reset()
         self._pwm.reset()
+        self._past[:] = [0.0 if self._thr_only else self._ballast.force_n] * self._lag   # at rest until now
         self._r1 = self._r2 = 0.0
         self._idf.reset()
         if self._adapt:
@@ -338,38 +384,50 @@ class AugmentedController(ComplementaryController):
             self._slp = _dc_states(self._lp, uc)
 
     # -- the hot path -------------------------------------------------------------
-    def step(self, depth_setpoint_m: float, depth_m: float) -> ControlOutput:
+    def step(self, depth_setpoint_m: float, depth_m: float, setpoint_ahead_m: float | None = None) -> ControlOutput:
         e = depth_setpoint_m - depth_m
         if e - e != 0.0:
             return ControlOutput(e, 0.0, 0.0, 0.0, 0, 0, True)
         z_raw = depth_m
         mkf = self._mkf
+        lag = self._lag
         if mkf is not None:
             depth_m = mkf.correct(depth_m)           # the loop runs on the model-filtered depth
+            if lag:
+                # the sample measured the vehicle lag ticks ago: bring it to now
+                depth_m, w_now = mkf.ahead(self._past)
+            else:
+                w_now = mkf.w
             e = depth_setpoint_m - depth_m
         uff = 0.0
         if self._ff:
             # reference z_r = z_d / ((T1 s + 1)(T2 s + 1)), exact (ZOH) states r1, r2 = z_r;
             # started at the measured depth, so it glides from where the vehicle is.
             zd = depth_setpoint_m
+            if self._preview and setpoint_ahead_m is not None and setpoint_ahead_m - setpoint_ahead_m == 0.0:
+                zd = setpoint_ahead_m                # the reference led by its own lag
             if not self._ff_seeded:
                 self._r1 = self._r2 = depth_m
                 self._ff_seeded = True
             a11, a12, a21, a22, b1, b2, i1, i2 = self._rf
             r1, r2 = self._r1, self._r2
-            d1 = (zd - r1) * i1
-            dr = (r1 - r2) * i2                      # z_r'
-            ddr = (d1 - dr) * i2                     # z_r''
-            uff = self._ff_m * ddr + self._ff_b * dr
+            r1n = a11 * r1 + a12 * r2 + b1 * zd
+            r2n = a21 * r1 + a22 * r2 + b2 * zd
+            dr = (r1 - r2) * i2                      # z_r' at this tick (it does not depend on z_d)
+            # The force held over this tick that takes the model from (z_r, z_r') now to the
+            # reference at the next tick: M z'' + beta z' = F integrated over T is
+            # M dv + beta dz = F T, exactly.  (The instantaneous M z_r'' + beta z_r', taken
+            # just after the new z_d, runs ahead by half a tick: 10 % too much force on a
+            # ramp at T1 = 1 s, which the PI then has to take back.)
+            uff = (self._ff_m * ((r1n - r2n) * i2 - dr) + self._ff_b * (r2n - r2)) * self._rate
             e = r2 - depth_m                         # the PI tracks the reference
-            self._r1 = a11 * r1 + a12 * r2 + b1 * zd
-            self._r2 = a21 * r1 + a22 * r2 + b2 * zd
+            self._r1, self._r2 = r1n, r2n
         else:
             dr = 0.0
         if mkf is None and (self._damp != 0.0 or self._match):
             self._est.update(z_raw)                  # kept warm while D may be scheduled on later
         if self._damp != 0.0:
-            uff += self._damp * (dr - (self._est.w if mkf is None else mkf.w))
+            uff += self._damp * (dr - (self._est.w if mkf is None else w_now))
         self._u_ff = uff
         sa, sb = self._sa, self._sb
         a_out = self._a_b0 * e + sa
@@ -406,6 +464,14 @@ class AugmentedController(ComplementaryController):
             pwm = quantise_pwm(u2, self._alpha2, self._pwm_step, self._pwm_max)
         if self._adapt or mkf is not None:
             applied = self._alpha2 * pwm + (0.0 if self._thr_only else self._ballast.force_n)
+            if lag:
+                # filter and identifier live lag ticks behind, where the sample is: the force
+                # of that tick, and this one's joins the queue
+                past = self._past
+                then = past[0]
+                del past[0]
+                past.append(applied)
+                applied = then
             if mkf is not None:
                 mkf.predict(applied)
             if self._adapt and self._idf.update(z_raw, applied):

@@ -67,6 +67,7 @@ class ComplementaryController:
     """
 
     _paper_only = True
+    preview_s = 0.0          # how far ahead the step wants the setpoint (0: it does not look ahead)
 
     def __init__(self, params: ControllerParams | None = None):
         params = params or ControllerParams()
@@ -170,7 +171,12 @@ class ComplementaryController:
         return states
 
     # -- the hot path ---------------------------------------------------------
-    def step(self, depth_setpoint_m: float, depth_m: float) -> ControlOutput:
+    def step(self, depth_setpoint_m: float, depth_m: float, setpoint_ahead_m: float | None = None) -> ControlOutput:
+        """One tick: the setpoint and the measured depth (m, down) -> forces and commands.
+
+        ``setpoint_ahead_m``, the planned setpoint preview_s seconds ahead, is
+        used only by a controller that looks ahead (preview_s > 0).
+        """
         e = depth_setpoint_m - depth_m
         if e - e != 0.0:
             # NaN or infinite error: no force, nothing commanded, and no state

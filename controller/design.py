@@ -24,6 +24,7 @@ FEEDFORWARDS = ("none", "model", "adaptive")
 DAMPING_SCHEDULES = ("fixed", "match")
 DEPTH_FILTERS = ("none", "model")
 PI_SCHEDULES = ("fixed", "match")
+PREVIEWS = ("none", "setpoint")
 
 
 @dataclass(frozen=True)
@@ -110,6 +111,15 @@ class ControllerParams:
     * ``pi_schedule = "match"`` (with ``adaptive``): for a vehicle that coasts
       r times longer than the model (M/beta), the PI's zero and crossover
       move down by r: tau' = r tau_pi_s, K' = k_pi / r^2 (r in [1, 3]).
+    * ``preview = "setpoint"`` (with ``model`` or ``adaptive``): the reference
+      filter is driven by the setpoint its own lag ahead (T + ff_filter_s
+      seconds; the caller passes it to the step), so on a planned profile it
+      no longer lags, and its lag T = M/beta is no longer capped at the
+      model's: the feedforward never brakes (controller/beyond.py).
+    * ``depth_delay_s`` (with ``depth_filter = "model"``): the depth sensor's
+      own delay (rounded to ticks): the model filter runs that far behind
+      and brings its estimate to now through the forces applied since, and
+      the identifier pairs each depth with the force of its own time.
     * ``depth_filter = "model"``: the loop runs on depth filtered through the
       heave model (identified, with ``adaptive``) and the force applied, a
       Kalman filter with an unknown steady force that wanders at
@@ -151,7 +161,9 @@ class ControllerParams:
     damping_schedule: str = "fixed"       # "match": D from the identified M and beta (gain scheduling)
     depth_filter: str = "none"            # "model": the loop runs on depth filtered through the heave model
     depth_filter_force_walk_n: float = 1e-4   # N/sqrt(s): how fast the unknown force may wander
+    depth_delay_s: float = 0.0            # the depth sensor's own delay, compensated by the model filter
     pi_schedule: str = "fixed"            # "match": the PI slowed to the identified vehicle's M/beta
+    preview: str = "none"                 # "setpoint": the reference driven by the planned setpoint ahead
     # ArduSub ALT_HOLD defaults (Sub 4.x, AC_PosControl); SI here, cm inside the law.
     ardusub_pos_p: float = 3.0            # PSC_POSZ_P, 1/s
     ardusub_accel_max_m_s2: float = 1.0   # PILOT_ACCEL_Z 100 cm/s^2
@@ -188,7 +200,7 @@ class ControllerParams:
                 and self.ballast_min_on_s == 0.0 and self.ballast_min_off_s == 0.0
                 and self.tank_design == "leaky" and self.feedforward == "none" and self.damping_n_s_m == 0.0
                 and self.damping_schedule == "fixed" and self.depth_filter == "none"
-                and self.pi_schedule == "fixed")
+                and self.pi_schedule == "fixed" and self.preview == "none" and self.depth_delay_s == 0.0)
 
     @property
     def effective_force_limit_n(self) -> float:
@@ -225,17 +237,25 @@ def check_options(p: ControllerParams) -> None:
     for name, allowed in (("allocation", ALLOCATIONS), ("law", LAWS), ("pwm_quantiser", PWM_QUANTISERS),
                           ("ballast_quantiser", BALLAST_QUANTISERS), ("tank_design", TANK_DESIGNS),
                           ("feedforward", FEEDFORWARDS), ("damping_schedule", DAMPING_SCHEDULES),
-                          ("depth_filter", DEPTH_FILTERS), ("pi_schedule", PI_SCHEDULES)):
+                          ("depth_filter", DEPTH_FILTERS), ("pi_schedule", PI_SCHEDULES),
+                          ("preview", PREVIEWS)):
         v = getattr(p, name)
         if v not in allowed:
             raise ValueError(f"{name} {v!r} is not one of {allowed}")
     for name in ("pwm_sd_leak_s", "ballast_min_on_s", "ballast_min_off_s", "ff_filter_s", "damping_n_s_m"):
         if not getattr(p, name) >= 0.0:
             raise ValueError(f"{name} = {getattr(p, name)!r} must be >= 0")
+    if not 0.0 <= p.depth_delay_s <= 2.0:
+        raise ValueError(f"depth_delay_s = {p.depth_delay_s!r} must be in [0, 2] s")
+    if p.depth_delay_s > 0.0 and p.depth_filter != "model":
+        raise ValueError("depth_delay_s is compensated by the model filter: it needs depth_filter = 'model'")
     if not p.depth_filter_force_walk_n > 0.0:
         raise ValueError(f"depth_filter_force_walk_n = {p.depth_filter_force_walk_n!r} must be > 0")
     if p.pi_schedule == "match" and p.feedforward != "adaptive":
         raise ValueError("pi_schedule = 'match' schedules from the identified vehicle: it needs feedforward = 'adaptive'")
+    if p.preview == "setpoint" and p.feedforward not in ("model", "adaptive"):
+        raise ValueError("preview = 'setpoint' leads the feedforward's reference: it needs feedforward = "
+                         "'model' or 'adaptive'")
     if p.damping_schedule == "match" and p.feedforward != "adaptive":
         raise ValueError("damping_schedule = 'match' schedules from the identified vehicle: "
                          "it needs feedforward = 'adaptive'")

@@ -168,6 +168,21 @@ class ModelKalman:
         self.p00, self.p01, self.p02 = p00 - k0 * p00, p01 - k0 * p01, p02 - k0 * p02
         return self.z
 
+    def ahead(self, forces_n) -> tuple[float, float]:
+        """(z, w) after the held forces given, one a tick, from the estimate (it is not changed).
+
+        With a sensor that reports depth lag ticks late, the filter runs lag
+        ticks behind (a sample corrects the state it measured) and this
+        brings its estimate to now through the forces applied since.
+        """
+        a, c, gz, gw, d = self.f_zw, self.f_ww, self.g_z, self.g_w, self.d
+        z, w = self.z, self.w
+        for f in forces_n:
+            u = f + d
+            z += a * w + gz * u
+            w = c * w + gw * u
+        return z, w
+
     def predict(self, force_n: float) -> None:
         """Step over one tick with force_n held (positive down)."""
         a, c, gz, gw = self.f_zw, self.f_ww, self.g_z, self.g_w

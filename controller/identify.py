@@ -34,18 +34,44 @@ Two guards against a long hold, where there is nothing to learn:
   capped at the prior's, so the estimate never becomes more uncertain
   than it started.
 
+The regressors are made of noisy depths, and least squares on noisy
+regressors reads their noise as part of the signal (errors in variables):
+with 2 mm of noise the paper's profile, which excites dv only at the ramp's
+two ends, read the 66 kg vehicle as 40-47 kg.  The sensor's noise is measured
+from the depth's second differences, sigma^2 = E[(z_k - 2 z_k-1 + z_k-2)^2] / 6
+for white noise (a motion's own second difference, a T^2, is 0.1 mm at
+0.01 m/s^2 and 10 Hz), averaged over NOISE_MEMORY_S; from it follows the
+regressors' noise covariance per window pair, Sigma = diag(6 sigma^2 / W^2,
+(2 n - 1.5) sigma^2 / n^2, 0) (dv and dz share no sample with a non-zero
+weight in both: uncorrelated).  Measured, not configured: a sensor quieter
+than depth_noise_m is not over-corrected (with 2 mm assumed on a perfect
+sensor the 66 kg vehicle read as 100-140 kg).
+The estimate reported is the bias-compensated one (Zheng's bias-eliminated
+least squares): with P the least-squares covariance for equation noise r
+and N the forgetting-weighted count of windows used,
+
+    (I - (N / r) P Sigma) theta = theta_LS,
+
+solved in closed form when a window closes; where that matrix is nearly
+singular (a correction of more than BC_MAX_GAIN times) the plain
+least-squares estimate is kept.
+
 Estimates are clamped to plausible ranges (M in [m_lo, m_hi], beta in
-[b_lo, b_hi]).  Work per tick: four additions; per window: a 3 x 3 RLS
-update in plain floats, in place (no allocation).
+[b_lo, b_hi]).  Work per tick: four additions and the noise's running
+mean; per window: a 3 x 3 RLS update and the 2 x 2 compensation solve in
+plain floats, in place (no allocation).
 """
 from __future__ import annotations
+
+BC_MAX_GAIN = 3.0     # the bias compensation may scale an estimate by at most this much
+NOISE_MEMORY_S = 60.0  # the sensor noise's running mean (of squared second differences) remembers this long
 
 
 class HeaveIdentifier:
     def __init__(self, rate_hz: float, mass_kg: float, damping_n_s_m: float, window_s: float = 2.0,
                  memory_s: float = 300.0, prior_sd=(30.0, 15.0, 0.5), noise_n_s: float = 0.2,
                  mass_range=(20.0, 300.0), damping_range=(1.0, 300.0), depth_noise_m: float = 0.002,
-                 excite_sigmas: float = 3.0):
+                 excite_sigmas: float = 3.0, compensate: bool = True):
         self.T = 1.0 / rate_hz
         self.n = max(1, int(round(window_s * rate_hz)))
         self.W = self.n * self.T
@@ -56,12 +82,20 @@ class HeaveIdentifier:
         # the regressors' own noise: dv = (z2 - 2 z1 + z0) / W; dz, the difference of two n-sample means
         self.dv_min = excite_sigmas * 6.0 ** 0.5 * depth_noise_m / self.W
         self.dz_min = excite_sigmas * (2.0 / self.n) ** 0.5 * depth_noise_m
+        self.k_dv = 6.0 / self.W ** 2                       # var(dv) per sigma^2
+        self.k_dz = (2.0 * self.n - 1.5) / self.n ** 2      # var(dz) per sigma^2
+        self.noise_a = min(1.0, self.T / NOISE_MEMORY_S)
+        self.compensate = compensate
         self.m_lo, self.m_hi = mass_range
         self.b_lo, self.b_hi = damping_range
         self.reset()
 
     def reset(self) -> None:
-        self.theta = list(self.theta0)
+        self.theta = list(self.theta0)       # least squares
+        self.est = list(self.theta0)         # ... bias-compensated: what is reported
+        self.n_used = 0.0                    # forgetting-weighted count of windows used
+        self.noise_var = 0.0                 # the sensor's noise variance as measured (m^2)
+        self.z1 = self.z2 = None             # the last two depths, for the second difference
         p = self.p0
         self.P = [[p[0], 0.0, 0.0], [0.0, p[1], 0.0], [0.0, 0.0, p[2]]]
         self.count = 0
@@ -74,15 +108,15 @@ class HeaveIdentifier:
 
     @property
     def mass_kg(self) -> float:
-        return min(max(self.theta[0], self.m_lo), self.m_hi)
+        return min(max(self.est[0], self.m_lo), self.m_hi)
 
     @property
     def damping_n_s_m(self) -> float:
-        return min(max(self.theta[1], self.b_lo), self.b_hi)
+        return min(max(self.est[1], self.b_lo), self.b_hi)
 
     @property
     def offset_n(self) -> float:
-        return self.theta[2]
+        return self.est[2]
 
     def update(self, z_m: float, applied_n: float) -> bool:
         """Call once per tick with this tick's depth and the force about to be applied over the tick.
@@ -90,6 +124,11 @@ class HeaveIdentifier:
         Returns True when a window closed and the estimate moved.
         """
         moved = False
+        z1 = self.z1
+        if z1 is not None and self.z2 is not None:
+            d2 = z_m - 2.0 * z1 + self.z2
+            self.noise_var += self.noise_a * (d2 * d2 / 6.0 - self.noise_var)
+        self.z2, self.z1 = z1, z_m
         if not self.started:
             self.z0, self.count, self.started = z_m, 0, True
         elif self.count == self.n:
@@ -157,3 +196,27 @@ class HeaveIdentifier:
         elif th[1] > self.b_hi:
             th[1] = self.b_hi
         self.windows += 1
+        self.n_used = lam * self.n_used + 1.0
+        self._compensate()
+
+    def _compensate(self) -> None:
+        """est from (I - (N/r) P Sigma) est = theta; Sigma has only its first two diagonal terms."""
+        th, est = self.theta, self.est
+        if not self.compensate:
+            est[0], est[1], est[2] = th
+            return
+        P = self.P
+        q = self.n_used * self.noise_var / self.r
+        cv, cz = q * self.k_dv, q * self.k_dz
+        a, b = 1.0 - cv * P[0][0], -cz * P[0][1]
+        c, d = -cv * P[1][0], 1.0 - cz * P[1][1]
+        det = a * d - b * c
+        if det <= 1.0 / BC_MAX_GAIN:
+            est[0], est[1], est[2] = th
+            return
+        m = (d * th[0] - b * th[1]) / det
+        k = (a * th[1] - c * th[0]) / det
+        if not (th[0] / BC_MAX_GAIN <= m <= th[0] * BC_MAX_GAIN and th[1] / BC_MAX_GAIN <= k <= th[1] * BC_MAX_GAIN):
+            est[0], est[1], est[2] = th
+            return
+        est[0], est[1], est[2] = m, k, th[2] + cv * P[2][0] * m + cz * P[2][1] * k

@@ -72,6 +72,7 @@ M_INERTIAL_KG = 31.0
 SD = dict(pwm_quantiser="sigma-delta", pwm_sd_leak_s=3.0, ballast_quantiser="sigma-delta")
 DWELL_LEAKY = dict(ballast_min_on_s=2.0, ballast_min_off_s=2.0)
 
+SENSOR = object()          # a [controller] value that is the cell's sensor's (see controller_keys)
 CONTROLLERS: dict[str, tuple[str, dict, bool | dict]] = {
     # name: (description, [controller] keys, tank-matched: False, True (DWELL_LEAKY on a leaky
     # tank), or the keys a leaky tank gets instead of DWELL_LEAKY)
@@ -106,14 +107,27 @@ CONTROLLERS["scheduled"] = (
     "filtered + the PI slowed to the identified vehicle's M/beta (tau_pi x r, k_pi / r^2)",
     {**CONTROLLERS["filtered"][1], "pi_schedule": "match"},
     CONTROLLERS["filtered"][2])
-RECOMMENDED = "scheduled"
-GOAL_CANDIDATES = ("model-ff", "adaptive", "matched", "filtered", "scheduled")
+# And the reference led along the planned profile by its own lag (controller/beyond.py): no lag
+# on a ramp, and a reference that coasts like the vehicle into the end of it, so no braking.
+# The depth sensor's own delay is told to the model filter and the identifier (SENSOR: the
+# cell's, as the integrator would configure their sensor's).
+CONTROLLERS["preview"] = (
+    "scheduled + the reference driven by the planned setpoint its lag (M/beta + 0.55 s) ahead, "
+    "and the sensor's delay compensated",
+    {**CONTROLLERS["scheduled"][1], "preview": "setpoint", "depth_delay_s": SENSOR},
+    CONTROLLERS["scheduled"][2])
+RECOMMENDED = "preview"
+GOAL_CANDIDATES = ("model-ff", "adaptive", "matched", "filtered", "scheduled", "preview")
 
 
-def controller_keys(name: str, tank_model: str) -> dict:
-    """The [controller] keys of a named option set for a plant with this tank model."""
+def controller_keys(name: str, tank_model: str, sensor_delay_s: float = 0.0) -> dict:
+    """The [controller] keys of a named option set for a plant with this tank model and sensor.
+
+    A key given as SENSOR takes the sensor's value: the integrator knows the
+    depth sensor's own delay as they know the tank (``depth_delay_s``).
+    """
     _, keys, matched = CONTROLLERS[name]
-    keys = dict(keys)
+    keys = {k: (sensor_delay_s if v is SENSOR else v) for k, v in keys.items()}
     if matched:
         keys["tank_design"] = tank_model
         if tank_model == "leaky":
@@ -122,9 +136,9 @@ def controller_keys(name: str, tank_model: str) -> dict:
 
 
 def controller_params(name: str, tank_model: str, tank_initial_kg: float = 0.0,
-                      base: ControllerParams | None = None) -> ControllerParams:
+                      base: ControllerParams | None = None, sensor_delay_s: float = 0.0) -> ControllerParams:
     base = base or ControllerParams()
-    p = base.with_(**controller_keys(name, tank_model))
+    p = base.with_(**controller_keys(name, tank_model, sensor_delay_s))
     if not p.is_paper:
         p = p.with_(tank_initial_kg=tank_initial_kg)
     return p
@@ -216,7 +230,8 @@ def make_grid(full: bool = False) -> list[Cell]:
 
 def simulate(name: str, cell: Cell, keep_trace: bool = False, rate_hz: float = 10.0, substeps: int = 5):
     """Fly one controller in one cell; returns (figures, trace or None)."""
-    cp = controller_params(name, cell.tank_model, cell.initial_tank_kg, ControllerParams(rate_hz=rate_hz))
+    cp = controller_params(name, cell.tank_model, cell.initial_tank_kg, ControllerParams(rate_hz=rate_hz),
+                           cell.delay_s)
     ctrl = make_controller(cp)
     plant = HeavePlant(cell.vehicle(), PlantState(depth_m=cell.initial_depth_m, tank_kg=cell.initial_tank_kg),
                        substeps=substeps)
@@ -239,7 +254,8 @@ def simulate(name: str, cell: Cell, keep_trace: bool = False, rate_hz: float = 1
         if noise is not None:
             zm += noise[i]
         zd = sp(i * dt)
-        out = step(zd, zm)
+        lead = ctrl.preview_s
+        out = step(zd, zm, sp(i * dt + lead)) if lead else step(zd, zm)
         zd_l[i], z_l[i], m_l[i], pwm_l[i], bal_l[i] = zd, z, st.tank_kg, out.pwm_cmd, out.ballast_cmd
         advance(dt, out.ballast_cmd, out.pwm_cmd)
     trace = {"t_s": np.arange(n) * dt, "setpoint_m": np.asarray(zd_l), "depth_m": np.asarray(z_l),
@@ -498,7 +514,8 @@ def write_report(out: Path, grid: dict, controllers, cells: list[Cell], wall_s: 
     doc = {
         "grid": "full" if full else "default",
         "wall_s": wall_s,
-        "controllers": {n: {"description": CONTROLLERS[n][0], "keys": CONTROLLERS[n][1],
+        "controllers": {n: {"description": CONTROLLERS[n][0],
+                            "keys": {k: ("the sensor's" if v is SENSOR else v) for k, v in CONTROLLERS[n][1].items()},
                             "tank_matched": CONTROLLERS[n][2]} for n in controllers},
         "criteria": {"band_m": BAND_M, "near_zero_thrust_n": NEAR_ZERO_THRUST_N,
                      "valve_rest_fraction_min": REST_FRACTION_MIN},
@@ -537,7 +554,7 @@ def write_report(out: Path, grid: dict, controllers, cells: list[Cell], wall_s: 
 
 # --- plots ----------------------------------------------------------------------------------
 
-TRACE_SET = ("paper", "thrusters-only", "ardusub", "model-ff", "adaptive")
+TRACE_SET = ("paper", "thrusters-only", "ardusub", "scheduled", "preview")
 
 
 def plot_all(out: Path, grid: dict, controllers) -> list[str]:

@@ -6,7 +6,7 @@ from typing import Callable
 
 import numpy as np
 
-from controller.complementary import ComplementaryController
+from controller import make_controller
 from controller.design import ControllerParams
 from controller.profiles import constant, paper_profile
 from .metrics import TRACE_FIELDS, figures
@@ -50,7 +50,7 @@ def run(scn: Scenario, vp: VehicleParams, cp: ControllerParams, substeps: int = 
     """Fly a scenario: at each tick read the depth, step the controller, hold the command."""
     vp = vp.with_(net_buoyancy_kg=scn.net_buoyancy_kg)
     cp = cp.with_(allocation=scn.allocation)
-    ctrl = ComplementaryController(cp)
+    ctrl = make_controller(cp)                 # the paper's, or the options a config selects
     plant = HeavePlant(vp, PlantState(depth_m=scn.initial_depth_m), substeps=substeps)
     dt = 1.0 / cp.rate_hz
     n = int(round((duration_s or scn.duration_s) * cp.rate_hz))
@@ -65,7 +65,8 @@ def run(scn: Scenario, vp: VehicleParams, cp: ControllerParams, substeps: int = 
     for i in range(n):
         t = i * dt
         zd = sp(t)
-        out = step(zd, st.depth_m)
+        lead = ctrl.preview_s                     # a planned profile: its future is known
+        out = step(zd, st.depth_m, sp(t + lead)) if lead else step(zd, st.depth_m)
         t_[i], zd_[i], z_[i], w_[i], m_[i] = t, zd, st.depth_m, st.heave_m_s, st.tank_kg
         uc_[i], u1_[i], u2_[i], b_[i], p_[i], s_[i] = (out.u_c_n, out.u1_kg_s, out.u2_n,
                                                         out.ballast_cmd, out.pwm_cmd, out.saturated)

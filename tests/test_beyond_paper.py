@@ -375,7 +375,8 @@ def headline():
     cells = [Cell("profile", 66.0, 15.8, "leaky"), Cell("profile", 66.0, 15.8, "integrating"),
              Cell("trim", 66.0, 15.8, "leaky", 0.005, 0.005), Cell("trim", 66.0, 15.8, "integrating", 0.005, 0.005),
              Cell("trim", 66.0, 15.8, "integrating", 0.1, 0.05)]
-    names = ["paper", "thrusters-only", "ardusub", "model-ff", "adaptive", "matched", "filtered", "scheduled"]
+    names = ["paper", "thrusters-only", "ardusub", "model-ff", "adaptive", "matched", "filtered", "scheduled",
+             "preview"]
     return run_grid(cells, names, workers=2, keep_traces=lambda c: False)["results"]
 
 
@@ -400,7 +401,7 @@ def test_headline_profile(headline):
         paper, thr = _f(headline, "paper", k), _f(headline, "thrusters-only", k)
         assert 0.25 < paper["rms_error_m"] < 0.40 and paper["final_error_m"] < -0.3
         assert 0.08 < thr["rms_error_m"] < 0.2 and abs(thr["thruster_impulse_n_s"] - 65.5) < 3.0
-        for name in ("model-ff", "adaptive", "matched", "filtered", "scheduled"):
+        for name in ("model-ff", "adaptive", "matched", "filtered", "scheduled", "preview"):
             f = _f(headline, name, k)
             assert f["rms_error_m"] <= 0.5 * paper["rms_error_m"]
             assert 15.8 * 4.0 - 1.0 <= f["thruster_impulse_n_s"] <= thr["thruster_impulse_n_s"]
@@ -424,7 +425,7 @@ def test_headline_trim(headline):
     k_l, k_i = "trim/leaky/M66/b15.8/trim5g/off+5g", "trim/integrating/M66/b15.8/trim5g/off+5g"
     paper = _f(headline, "paper", k_l)
     assert paper["steady_depth_p2p_m"] > 0.1 and abs(paper["tank_error_kg"]) < 0.002
-    for name in ("model-ff", "adaptive", "matched", "filtered", "scheduled"):
+    for name in ("model-ff", "adaptive", "matched", "filtered", "scheduled", "preview"):
         for key, rest in ((k_l, (0.5, 0.61)), (k_i, (0.9, 1.0)), ("trim/integrating/M66/b15.8/trim100g/off+50g",
                                                                   (0.9, 1.0))):
             f = _f(headline, name, key)

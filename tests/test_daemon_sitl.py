@@ -66,6 +66,24 @@ def test_lockstep_over_udp_reproduces_the_offline_trace(tmp_path, offline_neutra
     np.testing.assert_allclose(trace["u_c_n"], off["u_c_n"], rtol=1e-3, atol=1e-3)
 
 
+def test_lockstep_with_the_preview_the_daemon_looks_ahead_along_the_planned_profile(tmp_path):
+    """preview = "setpoint": the daemon passes the paper's profile its lead ahead to the controller,
+    as the offline run does: the same trace tick for tick over real UDP, and not the trace of the
+    same controller given no future (which is the controller without the preview)."""
+    keys = {"feedforward": "model", "ff_filter_s": 0.5, "preview": "setpoint"}
+    trace, summary, (brc, vrc) = fly(tmp_path, "paper-neutral", lockstep=True, quiet=True,
+                                     extra_bridge={"controller": keys})
+    assert (brc, vrc) == (0, 0)
+    vp, cp = load_vehicle()
+    off = run(SCENARIOS["paper-neutral"], vp, cp.with_(**keys)).trace
+    n = len(off["t_s"])
+    assert len(trace["t_s"]) == n
+    assert np.max(np.abs(trace["depth_m"] - off["depth_m"])) < 1e-4
+    assert np.array_equal(trace["pwm_cmd"], off["pwm_cmd"])
+    causal = run(SCENARIOS["paper-neutral"], vp, cp.with_(**{**keys, "preview": "none"})).trace
+    assert np.max(np.abs(causal["u_c_n"] - trace["u_c_n"])) > 0.1
+
+
 def test_free_running_paper_neutral_matches_offline_figures(tmp_path, offline_neutral):
     """On the clock at speedup 20: the same figures within what sampling can change.
 

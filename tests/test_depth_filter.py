@@ -178,3 +178,70 @@ def test_the_valve_rests_with_a_noisy_sensor(tank):
     assert filtered["settle_time_s"] is not None and filtered["settle_time_s"] < 600
     assert filtered["steady_mean_abs_thrust_n"] <= 0.005
     assert abs(filtered["tank_error_kg"]) < 0.0005
+
+
+# --- depth_delay_s: a sensor that reports late ----------------------------------------------
+
+def test_ahead_is_the_predict_step_repeated_on_a_copy():
+    kf = ModelKalman(10.0, 66.0, 15.8, 0.002, 1e-4)
+    kf.correct(5.0)
+    kf.predict(-3.0)
+    kf.correct(4.999)
+    kf.d = 0.05
+    z, w = kf.ahead([-3.43, 0.0, 1.2])
+    before = (kf.z, kf.w, kf.d, kf.p00)
+    twin = ModelKalman(10.0, 66.0, 15.8, 0.002, 1e-4)
+    twin.carry_state(kf)
+    for f in (-3.43, 0.0, 1.2):
+        twin.predict(f)
+    assert (z, w) == pytest.approx((twin.z, twin.w), abs=1e-15)
+    assert (kf.z, kf.w, kf.d, kf.p00) == before                  # the estimate itself is not moved
+    assert kf.ahead([]) == (kf.z, kf.w)
+
+
+def _climb_with_delay(delay_told_s, true_delay_s=0.2, seconds=200.0):
+    """The default vehicle climbing at 0.04 m/s under the `preview` keys, its depth sensor
+    true_delay_s late (no noise): per tick, the true depth and the depth the loop ran on."""
+    from sim.compare import CONTROLLERS, controller_keys
+    keys = controller_keys("preview", "integrating", delay_told_s)
+    ctrl = make_controller(TABLE1.with_(**keys))
+    plant = HeavePlant(VehicleParams(), PlantState(depth_m=5.0))
+    lag = int(round(true_delay_s * 10))
+    past = [5.0] * (lag + 1)
+    prof = lambda t: 5.0 if t < 20.0 else max(1.0, 5.0 - 0.04 * (t - 20.0))    # noqa: E731
+    true_z, loop_z = [], []
+    for i in range(int(seconds * 10)):
+        past[i % (lag + 1)] = plant.state.depth_m
+        zm = past[(i + 1) % (lag + 1)] if i >= lag else 5.0
+        t = i * 0.1
+        r_before = ctrl._r2
+        out = ctrl.step(prof(t), zm, prof(t + ctrl.preview_s))
+        true_z.append(plant.state.depth_m)
+        loop_z.append(r_before - ctrl._last_e)              # the loop's depth: the PI's e = r - z
+        plant.advance(0.1, out.ballast_cmd, out.pwm_cmd)
+    assert "X" not in CONTROLLERS
+    return np.array(true_z), np.array(loop_z), ctrl
+
+
+def test_a_late_sensor_told_to_the_filter_gives_the_loop_todays_depth():
+    """0.2 s late on a 0.04 m/s climb is 8 mm behind.  Told the delay, the model filter runs two ticks
+    behind and predicts to now: the loop's depth is within 0.5 mm of the true one along the climb
+    (0.07 mm measured; 8.3 mm behind without it), and the identifier, pairing each depth with the
+    force of its own time, finds the vehicle's 66 kg within 5 % (66.0; without, 69.0: M + beta tau)."""
+    z, zl, ctrl = _climb_with_delay(0.2)
+    climb = slice(400, 1100)                                   # 40-110 s: on the ramp
+    assert np.max(np.abs(zl[climb] - z[climb])) < 0.0005
+    z0, zl0, ctrl0 = _climb_with_delay(0.0)
+    assert np.median(zl0[climb] - z0[climb]) > 0.006           # the loop sees the vehicle 8 mm deeper
+    assert ctrl.state()["model_mass_kg"] == pytest.approx(66.0, rel=0.05)
+    assert ctrl0.state()["model_mass_kg"] > ctrl.state()["model_mass_kg"]
+
+
+def test_depth_delay_needs_the_model_filter_and_a_sane_value():
+    with pytest.raises(ValueError, match="depth_delay_s"):
+        make_controller(TABLE1.with_(allocation="applied", depth_delay_s=0.2))
+    base = TABLE1.with_(allocation="applied", feedforward="adaptive", depth_filter="model")
+    with pytest.raises(ValueError, match="depth_delay_s"):
+        make_controller(base.with_(depth_delay_s=5.0))
+    assert make_controller(base.with_(depth_delay_s=0.2))._lag == 2
+    assert not base.with_(depth_delay_s=0.2).is_paper

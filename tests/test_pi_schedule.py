@@ -81,21 +81,3 @@ def test_a_lightly_damped_vehicle_trims_with_the_pi_scheduled(cell):
     assert scheduled["settle_time_s"] is not None and scheduled["settle_time_s"] < 1200
     assert scheduled["steady_mean_abs_thrust_n"] <= 0.005
     assert scheduled["steady_valve_rest_fraction"] >= 0.5
-
-
-def test_the_readme_gives_the_scheduled_set_as_config():
-    """The README's [controller] snippet for an integrator is, key for key, the study's `scheduled`
-    set on a leaky tank, and the daemon's config checker accepts it."""
-    import tomllib
-    from pathlib import Path
-
-    from bridge.config import ACTUATORS, CONTROLLER, controller_params as cfg_params, validate
-    from sim.compare import controller_keys
-
-    text = (Path(__file__).resolve().parent.parent / "README.md").read_text()
-    block = text.split("For a vehicle of your own, `scheduled`")[1].split("```toml\n")[1].split("```")[0]
-    cfg = validate({**tomllib.loads(block), "actuators": {}}, (CONTROLLER, ACTUATORS), "README.md")
-    cp = cfg_params(cfg)
-    make_controller(cp)
-    want = controller_keys("scheduled", "leaky")
-    assert {k: getattr(cp, k) for k in want} == want
