@@ -91,11 +91,17 @@ def test_failsafe_entry_and_exit_are_events_and_visible_in_telemetry(procs, tmp_
     zport, uport = sitl.free_tcp_port(), sitl.free_udp_port()
     zs.router(zport)
     col = Collector(zs.client(zport), "auv/auv1/depth/telemetry", "auv/auv1/depth/events")
-    procs.vehicle(uport, "--initial-depth", "5", "--speedup", "5", "--fault", "depth-dropout:4:7")
+    # The fault window counts from the vehicle's start, so the daemon starts first and the vehicle
+    # once the daemon runs (a CI run saw the daemon start late and the dropout come 3.3 s into its
+    # flight, not 5): the vehicle then hears the daemon at once, and its clock starts with its first
+    # sample, the daemon's first depth.
     cfg = daemon_config(tmp_path, uport, setpoint={"source": "fixed", "depth_m": 5.0},
-                        failsafe={"recovery_s": 1.0}, zenoh={"connect": [f"tcp/127.0.0.1:{zport}"]})
-    b = procs.bridge(cfg, "--speedup", "5", "--duration", "14")
-    assert _wait_exit(b, 15) == 0, procs.log("bridge")
+                        failsafe={"recovery_s": 1.0, "startup_timeout_s": 60.0},
+                        zenoh={"connect": [f"tcp/127.0.0.1:{zport}"]})
+    b = procs.bridge(cfg, "--speedup", "5", "--duration", "30")
+    assert sitl.wait_for(lambda: "depth-bridge:" in procs.log("bridge"), 20), procs.log("bridge")
+    procs.vehicle(uport, "--initial-depth", "5", "--speedup", "5", "--fault", "depth-dropout:10:13")
+    assert _wait_exit(b, 25) == 0, procs.log("bridge")
     assert col.wait(lambda c: any(e["event"] == "stop" for e in c.records("events")), 3)
     ev = col.records("events")
     kinds = [e["event"] for e in ev]
@@ -103,12 +109,10 @@ def test_failsafe_entry_and_exit_are_events_and_visible_in_telemetry(procs, tmp_
     entered, cleared = ev[1], ev[2]
     assert entered["severity"] == "critical" and "depth_stale" in entered["text"] and "surface" in entered["text"]
     assert cleared["severity"] == "notice" and "depth_stale cleared" in cleared["text"]
-    # The dropout starts at vehicle time 4 s and the sample times out 1 s later.  The vehicle's
-    # clock starts with its first sample, which is when the daemon sees its first depth (the
-    # two processes start in either order: here it is the daemon's clock that counts).
+    # The dropout starts at vehicle time 10 s and the sample times out 1 s later.
     tel = col.records("telemetry")
     t_first = next(r["t_s"] for r in tel if r["depth_m"] is not None)
-    assert 4.0 < entered["t_s"] - t_first < 6.5 and cleared["t_s"] > entered["t_s"] + 2.0, (entered, t_first)
+    assert 10.0 < entered["t_s"] - t_first < 12.5 and cleared["t_s"] > entered["t_s"] + 2.0, (entered, t_first)
     assert [e["seq"] for e in ev] == [1, 2, 3, 4]
     during = [r for r in tel if entered["t_s"] <= r["t_s"] < cleared["t_s"]]
     assert during and all(r["failsafe"] == "surface" and r["ballast_cmd"] == -1 and not r["in_control"]
