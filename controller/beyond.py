@@ -228,8 +228,9 @@ class AugmentedController(ComplementaryController):
         self._idf = HeaveIdentifier(p.rate_hz, p.model_mass_kg, p.model_damping_n_s_m,
                                     depth_noise_m=p.estimator_noise_m)
         if idf is not None and self._adapt:                 # retune: keep what was learnt
-            self._idf.theta, self._idf.P, self._idf.n_used = idf.theta, idf.P, idf.n_used
-            self._idf._compensate()
+            n = self._idf
+            n.theta, n.P, n.n_used, n.noise_var, n.z1, n.z2 = idf.theta, idf.P, idf.n_used, idf.noise_var, idf.z1, idf.z2
+            n._compensate()
             self._adapt_reference()
 
     def _adapt_reference(self) -> None:

@@ -240,3 +240,31 @@ def test_the_readme_gives_the_recommended_set_as_config():
     make_controller(cp)
     want = controller_keys(RECOMMENDED, "leaky")
     assert {k: getattr(cp, k) for k in want} == want
+
+
+def test_a_retune_keeps_what_the_identifier_learnt_and_measured():
+    """Retuned (a parameter set over MAVLink, say) mid-flight on a noisy sensor: the identified M and
+    beta, the measured noise and the bias compensation carry over, so the estimate does not move."""
+    cell = Cell("profile", 100.0, 5.0, "leaky", noise_m=0.002)
+    keys = {**CONTROLLERS["preview"][1], "tank_design": "leaky", "depth_delay_s": 0.0}
+    p = TABLE1.with_(**keys)
+    ctrl = make_controller(p)
+    plant = HeavePlant(cell.vehicle(), PlantState(depth_m=5.0))
+    rng = np.random.default_rng(1)
+    for i in range(2200):
+        t = i * 0.1
+        out = ctrl.step(paper_profile(t), plant.state.depth_m + 0.002 * rng.standard_normal(),
+                        paper_profile(t + ctrl.preview_s))
+        plant.advance(0.1, out.ballast_cmd, out.pwm_cmd)
+    before = ctrl.state()
+    noise = ctrl._idf.noise_var
+    assert math.sqrt(noise) == pytest.approx(0.002, rel=0.2)
+    assert before["model_mass_kg"] != pytest.approx(66.0, rel=0.05)        # it did learn something
+    ctrl.retune(p.with_(k_pi=p.k_pi * 1.1))
+    after = ctrl.state()
+    assert ctrl._idf.noise_var == noise
+    # (re-compensated with the noise as measured now, not at the last window: within 0.1 %; the
+    # plain least-squares mass, what a retune that forgot the noise would report, is further off)
+    assert after["model_mass_kg"] == pytest.approx(before["model_mass_kg"], rel=1e-3)
+    assert after["model_damping_n_s_m"] == pytest.approx(before["model_damping_n_s_m"], rel=1e-3)
+    assert abs(ctrl._idf.theta[0] - before["model_mass_kg"]) > 0.01 * before["model_mass_kg"]
