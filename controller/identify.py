@@ -202,8 +202,8 @@ class HeaveIdentifier:
     def _compensate(self) -> None:
         """est from (I - (N/r) P Sigma) est = theta; Sigma has only its first two diagonal terms."""
         th, est = self.theta, self.est
+        est[0], est[1], est[2] = th                # plain least squares unless compensated below
         if not self.compensate:
-            est[0], est[1], est[2] = th
             return
         P = self.P
         q = self.n_used * self.noise_var / self.r
@@ -212,11 +212,9 @@ class HeaveIdentifier:
         c, d = -cv * P[1][0], 1.0 - cz * P[1][1]
         det = a * d - b * c
         if det <= 1.0 / BC_MAX_GAIN:
-            est[0], est[1], est[2] = th
             return
         m = (d * th[0] - b * th[1]) / det
         k = (a * th[1] - c * th[0]) / det
-        if not (th[0] / BC_MAX_GAIN <= m <= th[0] * BC_MAX_GAIN and th[1] / BC_MAX_GAIN <= k <= th[1] * BC_MAX_GAIN):
-            est[0], est[1], est[2] = th
-            return
-        est[0], est[1], est[2] = m, k, th[2] + cv * P[2][0] * m + cz * P[2][1] * k
+        g = BC_MAX_GAIN
+        if th[0] / g <= m <= th[0] * g and th[1] / g <= k <= th[1] * g:
+            est[0], est[1], est[2] = m, k, th[2] + cv * P[2][0] * m + cz * P[2][1] * k

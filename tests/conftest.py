@@ -35,6 +35,12 @@ class Procs:
         return self.start(["-m", "bridge.cli", "run", "--config", str(cfg),
                            "--trace", str(self.tmp / f"{name}.csv"), *extra], name)
 
+    def wait_running(self, name="bridge", timeout_s=20.0):
+        """Until the daemon has logged its start (it then ticks): fault windows count from the
+        vehicle's start, so a test that times a fault starts the daemon first and the vehicle
+        after this, wherever the machine's load puts the daemon's own start."""
+        assert sitl.wait_for(lambda: "depth-bridge:" in self.log(name), timeout_s), self.log(name)
+
     def log(self, name):
         p = self.tmp / f"{name}.log"
         return p.read_text() if p.exists() else ""

@@ -347,14 +347,6 @@ def test_matched_damping_gives_the_vehicle_the_design_models_time_constant(m_kg,
         assert _phase_margin_deg(m_kg, beta) < 15.0                          # what the schedule repairs
 
 
-def test_matched_damping_needs_the_identifier_and_is_refused_otherwise():
-    with pytest.raises(ValueError, match="damping_schedule"):
-        make_controller(TABLE1.with_(allocation="applied", damping_schedule="match"))
-    with pytest.raises(ValueError, match="damping_schedule"):
-        make_controller(TABLE1.with_(damping_schedule="sometimes"))
-    assert not TABLE1.with_(damping_schedule="match", feedforward="adaptive").is_paper
-
-
 def test_matched_damping_trims_a_lightly_damped_vehicle_the_adaptive_set_cannot():
     """beta = 5 (Table 1's PI: 5-14 degrees of margin on the quantised loop): the adaptive set keeps a
     limit cycle that the thrusters hold (tens of mN for ever); with the damping scheduled the vehicle

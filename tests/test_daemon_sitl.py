@@ -131,7 +131,7 @@ def test_depth_dropout_enters_failsafe_within_timeout_and_recovers(procs, tmp_pa
                      mavlink={"gcs_endpoint": f"udpin:127.0.0.1:{gport}"},
                      failsafe={"recovery_s": 2.0, "startup_timeout_s": 60.0})
     b = procs.bridge(cfg, "--speedup", "5", "--duration", "40")
-    assert sitl.wait_for(lambda: "depth-bridge:" in procs.log("bridge"), 20), procs.log("bridge")
+    procs.wait_running()
     procs.vehicle(port, "--initial-depth", "5", "--speedup", "5", "--fault", "depth-dropout:10:15")
     gcs = mav_client(f"udpout:127.0.0.1:{gport}")
     texts = []
@@ -183,7 +183,7 @@ def test_heartbeat_loss_failsafe(procs, tmp_path):
     cfg = bridge_cfg(tmp_path, port, setpoint={"source": "fixed", "depth_m": 6.0},
                      failsafe={"heartbeat_action": "neutral", "recovery_s": 1.0, "startup_timeout_s": 60.0})
     b = procs.bridge(cfg, "--speedup", "5", "--duration", "45")
-    assert sitl.wait_for(lambda: "depth-bridge:" in procs.log("bridge"), 20), procs.log("bridge")
+    procs.wait_running()
     procs.vehicle(port, "--initial-depth", "5", "--speedup", "5", "--fault", "heartbeat-loss:10:20")
     assert wait_exit(b, 30) == 0, procs.log("bridge")
     tr = sitl.from_first_sample(sitl.read_trace(tmp_path / "bridge.csv"))

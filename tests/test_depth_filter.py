@@ -235,13 +235,3 @@ def test_a_late_sensor_told_to_the_filter_gives_the_loop_todays_depth():
     assert np.median(zl0[climb] - z0[climb]) > 0.006           # the loop sees the vehicle 8 mm deeper
     assert ctrl.state()["model_mass_kg"] == pytest.approx(66.0, rel=0.05)
     assert ctrl0.state()["model_mass_kg"] > ctrl.state()["model_mass_kg"]
-
-
-def test_depth_delay_needs_the_model_filter_and_a_sane_value():
-    with pytest.raises(ValueError, match="depth_delay_s"):
-        make_controller(TABLE1.with_(allocation="applied", depth_delay_s=0.2))
-    base = TABLE1.with_(allocation="applied", feedforward="adaptive", depth_filter="model")
-    with pytest.raises(ValueError, match="depth_delay_s"):
-        make_controller(base.with_(depth_delay_s=5.0))
-    assert make_controller(base.with_(depth_delay_s=0.2))._lag == 2
-    assert not base.with_(depth_delay_s=0.2).is_paper

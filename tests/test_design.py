@@ -273,3 +273,28 @@ def test_a_delayed_b_path_would_fail_the_behavioural_check():
     u2_delayed = signal.sosfilt(dd.P2.as_sos(), uc_delayed)
     ref = signal.sosfilt(_reference_sos(p, "u2"), e)
     assert _relerr(u2_delayed, ref) > 1e-2
+
+
+# Options that build on another: (key, a good value, a bad value, the keys it needs).
+DEPENDENT_OPTIONS = [
+    ("damping_schedule", "match", "sometimes", dict(feedforward="adaptive")),
+    ("pi_schedule", "match", "often", dict(feedforward="adaptive")),
+    ("preview", "setpoint", "always", dict(allocation="thrusters-only", feedforward="model", ff_filter_s=0.5)),
+    ("depth_delay_s", 0.2, 5.0, dict(allocation="applied", feedforward="adaptive", depth_filter="model")),
+]
+
+
+@pytest.mark.parametrize("key,good,bad,needs", DEPENDENT_OPTIONS, ids=[c[0] for c in DEPENDENT_OPTIONS])
+def test_an_option_is_refused_without_what_it_needs_or_with_a_bad_value_and_is_not_the_paper(key, good, bad,
+                                                                                               needs):
+    from controller import make_controller
+    p = ControllerParams()
+    with pytest.raises(ValueError, match=key):
+        make_controller(p.with_(allocation="applied", **{key: good}))          # what it needs is missing
+    with pytest.raises(ValueError, match=key):
+        make_controller(p.with_(**needs, **{key: bad}))
+    ok = p.with_(**needs, **{key: good})
+    assert not ok.is_paper
+    ctrl = make_controller(ok)
+    if key == "depth_delay_s":
+        assert ctrl._lag == 2                                                  # 0.2 s at 10 Hz

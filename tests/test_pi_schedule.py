@@ -59,14 +59,6 @@ def test_rescheduling_is_bumpless():
     assert (ctrl._pi_k, ctrl._pi_tau) == (k, tau)
 
 
-def test_refused_without_the_identifier():
-    with pytest.raises(ValueError, match="pi_schedule"):
-        make_controller(TABLE1.with_(allocation="applied", pi_schedule="match"))
-    with pytest.raises(ValueError, match="pi_schedule"):
-        make_controller(TABLE1.with_(pi_schedule="often"))
-    assert not TABLE1.with_(pi_schedule="match", feedforward="adaptive").is_paper
-
-
 @pytest.mark.parametrize("cell", [Cell("trim", 50.0, 5.0, "leaky", 0.005, -0.005),
                                   Cell("trim", 66.0, 5.0, "integrating", 0.005, 0.005, 0.002, 0.2)])
 def test_a_lightly_damped_vehicle_trims_with_the_pi_scheduled(cell):

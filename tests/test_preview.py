@@ -114,14 +114,6 @@ def test_without_a_future_the_step_is_the_causal_one():
     assert a.preview_s == 0.0 and b.preview_s > 0.0
 
 
-def test_preview_needs_a_feedforward_and_is_not_the_paper():
-    with pytest.raises(ValueError, match="preview"):
-        make_controller(TABLE1.with_(allocation="applied", preview="setpoint"))
-    with pytest.raises(ValueError, match="preview"):
-        make_controller(FF_MODEL.with_(preview="always"))
-    assert not FF_MODEL.with_(preview="setpoint").is_paper
-
-
 def test_adaptive_preview_lag_is_the_identified_time_constant_floored_at_the_model():
     """With the preview T1 follows the identified M/beta above the model's (a reference that coasts
     faster than the vehicle asks for braking; slower only pushes less), up to PREVIEW_T1_MAX_S;

@@ -99,7 +99,7 @@ def test_failsafe_entry_and_exit_are_events_and_visible_in_telemetry(procs, tmp_
                         failsafe={"recovery_s": 1.0, "startup_timeout_s": 60.0},
                         zenoh={"connect": [f"tcp/127.0.0.1:{zport}"]})
     b = procs.bridge(cfg, "--speedup", "5", "--duration", "30")
-    assert sitl.wait_for(lambda: "depth-bridge:" in procs.log("bridge"), 20), procs.log("bridge")
+    procs.wait_running()
     procs.vehicle(uport, "--initial-depth", "5", "--speedup", "5", "--fault", "depth-dropout:10:13")
     assert _wait_exit(b, 25) == 0, procs.log("bridge")
     assert col.wait(lambda c: any(e["event"] == "stop" for e in c.records("events")), 3)
