@@ -41,7 +41,7 @@ This module does the same arithmetic with the same defaults
   works in cm with z up, as ArduSub does, so the gains are ArduSub's numbers.
 * The ballast is never used (ArduSub knows no ballast).
 
-Plain floats on the hot path; the Kalman gains are computed once (scipy).
+Plain floats on the hot path; the Kalman gains are computed once (controller/estimator.py, plain floats).
 """
 from __future__ import annotations
 

@@ -275,7 +275,7 @@ class AugmentedController(ComplementaryController):
         nothing), so for the small motions of a trim the ballast and the PI
         see the bare vehicle, which at beta 5 left Table 1's PI a limit
         cycle.  A(s) of eq. (26) is re-discretised in closed form (Tustin, as
-        controller.design.discretise does with scipy: checked in the tests)
+        controller.design.discretise does: checked in the tests)
         and re-seated so its next output is unchanged: no bump.  Re-designed
         only when K or tau moves by more than PI_RETUNE_REL.
         """

@@ -4,16 +4,22 @@ Everything here is a transfer function in the Laplace variable ``s``,
 stored as numerator and denominator coefficients in descending powers
 (scipy.signal's convention).  Nothing in this module does I/O.
 
+What a controller needs at construction (the design, the complementary
+check, the Tustin discretisation) is plain Python floats, in closed form:
+this module imports neither numpy nor scipy, so a daemon that builds a
+controller loads neither for it.  numpy is imported inside the functions
+that only analysis uses (frequency responses on arrays, TF products and
+sums, ``as_sos``), scipy only to factor a TF given without its zeros and
+poles.  tests/test_design.py checks the closed forms against scipy.signal.
+
 Units: depth error in m, forces in N, ballast flow in kg/s, time in s.
 Force and depth are positive down.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 from typing import Sequence
-
-import numpy as np
-from scipy import signal
 
 ALLOCATIONS = ("complementary", "thrusters-only", "applied")
 LAWS = ("complementary", "ardusub")
@@ -42,25 +48,51 @@ class TF:
 
     @classmethod
     def from_zpk(cls, zeros, poles, gain) -> "TF":
-        num, den = signal.zpk2tf(zeros, poles, gain)
-        return cls(tuple(np.atleast_1d(num).tolist()), tuple(np.atleast_1d(den).tolist()),
-                   (tuple(zeros), tuple(poles), float(gain)))
+        """num = gain * prod(s - z), den = prod(s - p): scipy.signal.zpk2tf for real roots, in floats."""
+        zeros, poles = tuple(float(z) for z in zeros), tuple(float(p) for p in poles)
+        gain = float(gain)
+        num = tuple(gain * c for c in _poly(zeros))
+        return cls(num, _poly(poles), (zeros, poles, gain))
 
     def __mul__(self, other: "TF") -> "TF":
+        import numpy as np
         return TF(tuple(np.polymul(self.num, other.num)), tuple(np.polymul(self.den, other.den)))
 
     def __add__(self, other: "TF") -> "TF":
+        import numpy as np
         num = np.polyadd(np.polymul(self.num, other.den), np.polymul(other.num, self.den))
         return TF(tuple(num), tuple(np.polymul(self.den, other.den)))
 
-    def freq(self, w_rad_s: np.ndarray) -> np.ndarray:
-        """Complex frequency response at the angular frequencies given."""
-        _, h = signal.freqs(self.num, self.den, worN=np.asarray(w_rad_s, dtype=float))
-        return h
+    def freq(self, w_rad_s):
+        """Complex frequency response at the angular frequencies given (an array, as scipy.signal.freqs)."""
+        import numpy as np
+        s = 1j * np.atleast_1d(np.asarray(w_rad_s, dtype=float))
+        return _horner(self.num, s, np.zeros_like(s)) / _horner(self.den, s, np.zeros_like(s))
+
+    def freq_list(self, w_rad_s: Sequence[float]) -> list[complex]:
+        """The same response as ``freq``, in plain complex floats (no numpy: the load-time check)."""
+        num, den = self.num, self.den
+        return [_horner(num, 1j * w, 0j) / _horner(den, 1j * w, 0j) for w in w_rad_s]
 
     @property
     def is_zero(self) -> bool:
-        return not np.any(np.asarray(self.num))
+        return not any(c != 0.0 for c in self.num)
+
+
+def _poly(roots: Sequence[float]) -> tuple[float, ...]:
+    """Coefficients (descending powers) of prod(s - r): numpy.poly's convolution, term by term."""
+    a = [1.0]
+    for r in roots:
+        # a * (s - r): the same products and sums numpy.convolve forms, so the same floats
+        a = [a[0]] + [a[i] + a[i - 1] * -r for i in range(1, len(a))] + [a[-1] * -r]
+    return tuple(a)
+
+
+def _horner(coef, s, y):
+    """Polynomial (descending coefficients) at s by Horner's rule from y = 0: scipy.signal.freqs's polyval."""
+    for c in coef:
+        y = y * s + c
+    return y
 
 
 @dataclass(frozen=True)
@@ -303,23 +335,41 @@ def design(params: ControllerParams) -> Design:
     return Design(p, C1, C2, P1, P2, PI, A, B)
 
 
-def default_grid(params: ControllerParams, n: int = 400) -> np.ndarray:
-    """Angular frequencies from well below the split to the Nyquist frequency."""
-    w_lo = 1e-3 / params.tau_f_s
-    w_hi = np.pi * params.rate_hz
-    return np.logspace(np.log10(w_lo), np.log10(w_hi), n)
+def _log_grid(params: ControllerParams, n: int = 400) -> list[float]:
+    """n angular frequencies, evenly spaced in log, from well below the split to the Nyquist frequency."""
+    lo = math.log10(1e-3 / params.tau_f_s)
+    hi = math.log10(math.pi * params.rate_hz)
+    if n == 1:
+        return [10.0 ** lo]
+    step = (hi - lo) / (n - 1)
+    return [10.0 ** (lo + i * step) for i in range(n - 1)] + [10.0 ** hi]
 
 
-def complementary_residual(d: Design, w_rad_s: np.ndarray | None = None) -> tuple[float, float]:
-    """Largest |C1 P1 + C2 P2 - 1| over the grid, and the frequency where it is."""
-    w = default_grid(d.params) if w_rad_s is None else np.asarray(w_rad_s, dtype=float)
-    total = d.C1.freq(w) * d.P1.freq(w) + d.C2.freq(w) * d.P2.freq(w)
-    err = np.abs(total - 1.0)
-    i = int(np.argmax(err))
-    return float(err[i]), float(w[i])
+def default_grid(params: ControllerParams, n: int = 400):
+    """Angular frequencies from well below the split to the Nyquist frequency (an array)."""
+    import numpy as np
+    return np.array(_log_grid(params, n))
 
 
-def check_complementary(d: Design, w_rad_s: np.ndarray | None = None, tol: float = 1e-9) -> float:
+def complementary_residual(d: Design, w_rad_s=None) -> tuple[float, float]:
+    """Largest |C1 P1 + C2 P2 - 1| over the grid, and the frequency where it is.
+
+    Plain floats (it runs at every controller's construction); ``w_rad_s``
+    may be any sequence of angular frequencies, default ``default_grid``.
+    """
+    w = _log_grid(d.params) if w_rad_s is None else [float(x) for x in w_rad_s]
+    c1, p1, c2, p2 = (d.C1.freq_list(w), d.P1.freq_list(w), d.C2.freq_list(w), d.P2.freq_list(w))
+    worst, i_worst = -1.0, 0
+    for i in range(len(w)):
+        err = abs(c1[i] * p1[i] + c2[i] * p2[i] - 1.0)
+        if err > worst or err != err:            # the first largest, as numpy.argmax; NaN wins
+            worst, i_worst = err, i
+            if err != err:
+                break
+    return float(worst), float(w[i_worst])
+
+
+def check_complementary(d: Design, w_rad_s=None, tol: float = 1e-9) -> float:
     """Refuse a design whose weights are not complementary; return the residual."""
     res, w_at = complementary_residual(d, w_rad_s)
     if not res <= tol:
@@ -347,47 +397,81 @@ class DiscreteFilter:
 
     sections: tuple[Section, ...]
 
-    def freq(self, w_rad_s: np.ndarray, fs_hz: float) -> np.ndarray:
+    def freq(self, w_rad_s, fs_hz: float):
+        import numpy as np
         zinv = np.exp(-1j * np.asarray(w_rad_s, dtype=float) / fs_hz)
         h = np.ones_like(zinv)
         for s in self.sections:
             h = h * (s.b0 + s.b1 * zinv) / (1.0 + s.a1 * zinv)
         return h
 
-    def as_sos(self) -> np.ndarray:
+    def as_sos(self):
         """The same filter in scipy's second-order-section layout (one row per section)."""
+        import numpy as np
         return np.array([[s.b0, s.b1, 0.0, 1.0, s.a1, 0.0] for s in self.sections]) \
             if self.sections else np.array([[0.0, 0.0, 0.0, 1.0, 0.0, 0.0]])
 
 
+def bilinear_zpk(zeros: Sequence[float], poles: Sequence[float], gain: float,
+                 fs_hz: float) -> tuple[list[float], list[float], float]:
+    """Tustin of real zeros, poles and gain, s = 2 fs (z - 1)/(z + 1): scipy.signal.bilinear_zpk in floats.
+
+    Each root r maps to (2 fs + r)/(2 fs - r), the zeros at infinity (one
+    for each pole beyond the zeros) to z = -1, and the gain becomes
+    k prod(2 fs - z) / prod(2 fs - p), so that the response at s = 0 and at
+    z = 1 agree.  The same operations in the same order as scipy, so the
+    same floats (tests/test_design.py compares them).
+    """
+    fs = float(fs_hz)
+    if not fs > 0.0 or math.isinf(fs):
+        raise ValueError(f"sampling frequency {fs_hz!r} must be a positive number")
+    degree = len(poles) - len(zeros)
+    if degree < 0:
+        raise ValueError("improper transfer function: more zeros than poles")
+    fs2 = 2.0 * fs
+    zd = [(fs2 + z) / (fs2 - z) for z in zeros] + [-1.0] * degree
+    pd = [(fs2 + p) / (fs2 - p) for p in poles]
+    return zd, pd, gain * (math.prod(fs2 - z for z in zeros) / math.prod(fs2 - p for p in poles))
+
+
 def discretise(tf: TF, fs_hz: float) -> DiscreteFilter:
-    """Tustin (bilinear) discretisation with scipy, as first-order sections.
+    """Tustin (bilinear) discretisation, as first-order sections, in closed form.
 
     Each real pole is paired with its nearest zero (zeros at infinity map
     to z = -1 under Tustin, so the counts match).  All the design's poles
-    are real; a complex pole is refused rather than mishandled.
+    are real; a complex pole is refused rather than mishandled.  A TF built
+    from zeros and poles (all of the design's) is discretised in plain
+    floats; one given only as polynomials is factored by scipy first.
     """
     if tf.is_zero:
         return DiscreteFilter((Section(0.0, 0.0, 0.0),))
     if tf.zpk is not None:
-        z, p, k = (np.asarray(tf.zpk[0], float), np.asarray(tf.zpk[1], float), tf.zpk[2])
+        z, p, k = tf.zpk
     else:
-        z, p, k = signal.tf2zpk(tf.num, tf.den)
-    zd, pd, kd = signal.bilinear_zpk(z, p, k, fs_hz)
-    if np.any(np.abs(np.imag(pd)) > 0) or np.any(np.abs(np.imag(zd)) > 0):
-        raise ValueError("discretise() handles real poles and zeros only")
-    zeros = sorted(np.real(zd).tolist())
-    poles = sorted(np.real(pd).tolist())
+        z, p, k = _roots_of(tf)
+    zd, pd, kd = bilinear_zpk(z, p, k, fs_hz)
+    zeros = sorted(zd)
+    poles = sorted(pd)
     if len(poles) == 0:
-        return DiscreteFilter((Section(float(np.real(kd)), 0.0, 0.0),))
+        return DiscreteFilter((Section(kd, 0.0, 0.0),))
     sections = []
-    gain = float(np.real(kd))
+    gain = kd
     for i, pole in enumerate(poles):
         j = min(range(len(zeros)), key=lambda j: abs(zeros[j] - pole))
         zero = zeros.pop(j)
         b0 = gain if i == 0 else 1.0
         sections.append(Section(b0, -zero * b0, -pole))
     return DiscreteFilter(tuple(sections))
+
+
+def _roots_of(tf: TF) -> tuple[list[float], list[float], float]:
+    """Zeros, poles and gain of a TF given as polynomials (analysis only: scipy), refused if complex."""
+    import numpy as np
+    from scipy import signal
+    z, p, k = signal.tf2zpk(tf.num, tf.den)
+    if np.any(np.imag(z) != 0) or np.any(np.imag(p) != 0):
+        raise ValueError("discretise() handles real poles and zeros only")
+    return np.real(z).tolist(), np.real(p).tolist(), float(np.real(k))
 
 
 @dataclass(frozen=True)

@@ -19,33 +19,97 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-from scipy import linalg, signal
-
 
 def kalman_gains(rate_hz: float, noise_m: float, jerk: float) -> tuple[tuple[float, ...], tuple[float, float, float]]:
     """Steady-state Kalman gain of the constant-acceleration (white-jerk) model from depth alone.
 
     Continuous model x = (z, w, a), x' = A x + [0, 0, 1] j with j white of
     intensity q = jerk^2 (m^2/s^5); measured y = z + v, v of variance
-    noise_m^2.  A and the input are discretised with scipy.signal.cont2discrete
-    (zero-order hold: exact for this chain of integrators), the process noise
-    in closed form (Van Loan), and the gain from the discrete Riccati
-    equation.  Returns (F entries T, T^2/2) and the gain (k_z, k_w, k_a).
+    noise_m^2.  Over a tick T the zero-order-hold step of this chain of
+    integrators is exact and closed form, F = [[1, T, T^2/2], [0, 1, T],
+    [0, 0, 1]], and so is the process noise (Van Loan),
+    Q = q [[T^5/20, T^4/8, T^3/6], [T^4/8, T^3/3, T^2/2], [T^3/6, T^2/2, T]].
+    The a priori covariance P solves the discrete Riccati equation
+    P = F P F' - F P H' (H P H' + R)^-1 H P F' + Q (H = [1, 0, 0], R =
+    noise_m^2), here by the structure-preserving doubling algorithm in
+    plain floats (``_dare_doubling``), and K = P H' / (H P H' + R).
+    Returns (F entries T, T^2/2) and the gain (k_z, k_w, k_a).
     """
     T = 1.0 / rate_hz
-    A = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [0.0, 0.0, 0.0]])
-    Bc = np.array([[0.0], [0.0], [1.0]])
-    F, _, _, _, _ = signal.cont2discrete((A, Bc, np.eye(3), np.zeros((3, 1))), T, method="zoh")
     q = jerk * jerk
-    Q = q * np.array([[T ** 5 / 20, T ** 4 / 8, T ** 3 / 6],
-                      [T ** 4 / 8, T ** 3 / 3, T ** 2 / 2],
-                      [T ** 3 / 6, T ** 2 / 2, T]])
-    H = np.array([[1.0, 0.0, 0.0]])
-    R = np.array([[noise_m * noise_m]])
-    P = linalg.solve_discrete_are(F.T, H.T, Q, R)          # a priori covariance
-    K = P @ H.T / (H @ P @ H.T + R)
-    return (float(F[0, 1]), float(F[0, 2])), tuple(float(x) for x in K[:, 0])
+    F = ((1.0, T, T * T / 2), (0.0, 1.0, T), (0.0, 0.0, 1.0))
+    Q = ((q * T ** 5 / 20, q * T ** 4 / 8, q * T ** 3 / 6),
+         (q * T ** 4 / 8, q * T ** 3 / 3, q * T ** 2 / 2),
+         (q * T ** 3 / 6, q * T ** 2 / 2, q * T))
+    r = noise_m * noise_m
+    P = _dare_doubling(F, Q, r)
+    s = P[0][0] + r
+    return (F[0][1], F[0][2]), (P[0][0] / s, P[1][0] / s, P[2][0] / s)
+
+
+def _matmul3(a, b):
+    return [[a[i][0] * b[0][j] + a[i][1] * b[1][j] + a[i][2] * b[2][j] for j in range(3)] for i in range(3)]
+
+
+def _solve3(w, b):
+    """w^-1 b for 3 x 3 matrices: Gaussian elimination with partial pivoting."""
+    m = [list(w[i]) + list(b[i]) for i in range(3)]
+    for c in range(3):
+        p = max(range(c, 3), key=lambda i: abs(m[i][c]))
+        m[c], m[p] = m[p], m[c]
+        for i in range(c + 1, 3):
+            f = m[i][c] / m[c][c]
+            for k in range(c, 6):
+                m[i][k] -= f * m[c][k]
+    x = [[0.0] * 3 for _ in range(3)]
+    for j in range(3):
+        for i in (2, 1, 0):
+            v = m[i][3 + j]
+            for k in range(i + 1, 3):
+                v -= m[i][k] * x[k][j]
+            x[i][j] = v / m[i][i]
+    return x
+
+
+def _dare_doubling(F, Q, r: float, max_doublings: int = 100) -> list[list[float]]:
+    """Stabilising solution of P = F P F' - F P H'(H P H' + r)^-1 H P F' + Q, H = [1, 0, 0], r > 0.
+
+    The structure-preserving doubling algorithm (Chu, Fan and Lin 2005) for
+    X = A' X (I + G X)^-1 A + Q with A = F', G = H' H / r:
+
+        W = I + G_k H_k,
+        A_k+1 = A_k W^-1 A_k,  G_k+1 = G_k + A_k W^-1 G_k A_k',  H_k+1 = H_k + A_k' H_k W^-1 A_k,
+
+    from A_0 = A, G_0 = G, H_0 = Q; H_k -> P quadratically (the k-th step
+    covers 2^k steps of the Riccati recursion), so a filter whose poles sit
+    close to z = 1 (a high rate, little jerk) needs tens of doublings where
+    the recursion would need thousands of steps.  Stops when a doubling no
+    longer moves any entry of H by more than 1e-15 of its scale
+    sqrt(H_ii H_jj).  It is the equation scipy.linalg.solve_discrete_are
+    (F', H', Q, r) solves; on this one, whose entries span q T^5 to 1/r,
+    the doubling is the more accurate of the two (tests/test_design.py
+    compares both with a 50-digit solution where they differ).
+    """
+    a = [[F[j][i] for j in range(3)] for i in range(3)]          # A = F'
+    g = [[1.0 / r, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]
+    h = [list(row) for row in Q]
+    for _ in range(max_doublings):
+        w = [[(1.0 if i == j else 0.0) + g[i][0] * h[0][j] + g[i][1] * h[1][j] + g[i][2] * h[2][j]
+              for j in range(3)] for i in range(3)]
+        wa = _solve3(w, a)
+        wg = _solve3(w, g)
+        at = [[a[j][i] for j in range(3)] for i in range(3)]
+        dh = _matmul3(_matmul3(at, h), wa)
+        dg = _matmul3(_matmul3(a, wg), at)
+        a = _matmul3(a, wa)
+        h_new = [[h[i][j] + dh[i][j] for j in range(3)] for i in range(3)]
+        g = [[g[i][j] + dg[i][j] for j in range(3)] for i in range(3)]
+        moved = any(abs(h_new[i][j] - h[i][j]) > 1e-15 * math.sqrt(abs(h_new[i][i] * h_new[j][j]))
+                    for i in range(3) for j in range(3))
+        h = h_new
+        if not moved:
+            break
+    return h
 
 
 class DepthKalman:

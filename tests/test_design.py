@@ -298,3 +298,191 @@ def test_an_option_is_refused_without_what_it_needs_or_with_a_bad_value_and_is_n
     ctrl = make_controller(ok)
     if key == "depth_delay_s":
         assert ctrl._lag == 2                                                  # 0.2 s at 10 Hz
+
+
+# --- the closed forms against scipy ---------------------------------------------------------
+#
+# A controller's construction (design, complementary check, Tustin; the
+# depth-only Kalman filter's gains) is plain floats in controller/, so the
+# daemon loads no scipy.  These check each closed form against the
+# scipy.signal / scipy.linalg call it replaces, to 1e-12 relative, over
+# rates 1..1000 Hz and Table 1 with a spread around it.
+
+CF_RATES_HZ = (1.0, 2.0, 3.3, 5.0, 10.0, 21.0, 39.0, 50.0, 100.0, 200.0, 400.0, 500.0, 777.0, 1000.0)
+
+
+def _spread():
+    """Table 1 and parameter sets around it (each value x 1/10..10), both tanks, both allocations."""
+    base = TABLE1
+    out = [base, base.with_(allocation="thrusters-only"), base.with_(tank_design="integrating")]
+    for f in (0.1, 0.5, 2.0, 10.0):
+        out += [base.with_(tau_f_s=base.tau_f_s * f), base.with_(k_tank_1_s=base.k_tank_1_s * f),
+                base.with_(tau_pi_s=base.tau_pi_s * f), base.with_(k_pi=base.k_pi * f),
+                base.with_(aw_pole_1_s=base.aw_pole_1_s * f)]
+    return out
+
+
+def _rel(a, b) -> float:
+    a, b = np.asarray(a, dtype=complex), np.asarray(b, dtype=complex)
+    return float(np.max(np.abs(a - b) / np.maximum(np.abs(b), 1e-300))) if a.size else 0.0
+
+
+def _design_tfs(p):
+    """The design's TFs, and the ballast share C1 P1 that controller/beyond.py discretises."""
+    d = design(p)
+    lp = TF.from_zpk((-0.5 / p.tau_f_s,), (-1.0 / p.tau_f_s, -1.0 / p.tau_f_s), 2.0 / p.tau_f_s)
+    return {"C1": d.C1, "C2": d.C2, "P1": d.P1, "P2": d.P2, "PI": d.PI, "A": d.A, "B": d.B, "C1P1": lp}
+
+
+@pytest.mark.parametrize("p", _spread())
+def test_from_zpk_is_zpk2tf(p):
+    for name, tf in _design_tfs(p).items():
+        num, den = signal.zpk2tf(*tf.zpk)
+        assert _rel(tf.num, np.atleast_1d(num)) <= 1e-12, name
+        assert _rel(tf.den, np.atleast_1d(den)) <= 1e-12, name
+
+
+def _sections_from(zd, pd, kd):
+    """First-order sections from a discrete zpk: each sorted pole with its nearest zero, the gain first."""
+    zeros, poles = sorted(np.real(zd).tolist()), sorted(np.real(pd).tolist())
+    if not poles:
+        return [(float(kd), 0.0, 0.0)]
+    out = []
+    for i, pole in enumerate(poles):
+        zero = zeros.pop(min(range(len(zeros)), key=lambda j: abs(zeros[j] - pole)))
+        b0 = float(kd) if i == 0 else 1.0
+        out.append((b0, -zero * b0, -pole))
+    return out
+
+
+@pytest.mark.parametrize("fs", CF_RATES_HZ)
+def test_bilinear_zpk_and_discretise_are_scipys(fs):
+    from controller.design import bilinear_zpk
+    for p in _spread():
+        for name, tf in _design_tfs(p).items():
+            z, pl, k = tf.zpk
+            zd, pd, kd = bilinear_zpk(z, pl, k, fs)
+            szd, spd, skd = signal.bilinear_zpk(np.asarray(z, float), np.asarray(pl, float), k, fs)
+            assert _rel(sorted(zd), np.sort(np.real(szd))) <= 1e-12, name
+            assert _rel(sorted(pd), np.sort(np.real(spd))) <= 1e-12, name
+            assert abs(kd - skd) <= 1e-12 * abs(skd), name
+            # and the sections: those scipy's zeros, poles and gain make, paired the same way
+            got = [(s.b0, s.b1, s.a1) for s in discretise(tf, fs).sections]
+            ref = _sections_from(szd, spd, skd) if not tf.is_zero else [(0.0, 0.0, 0.0)]
+            assert len(got) == len(ref), name
+            for g, r in zip(got, ref):
+                assert all(abs(x - y) <= 1e-12 * abs(y) for x, y in zip(g, r)), (name, got, ref)
+
+
+@pytest.mark.parametrize("p", _spread())
+def test_frequency_responses_and_the_complementary_check_are_scipys(p):
+    w = default_grid(p)
+    d = design(p)
+    for name in ("C1", "C2", "P1", "P2", "PI", "A", "B"):
+        tf = getattr(d, name)
+        _, h = signal.freqs(tf.num, tf.den, worN=w)
+        assert _rel(tf.freq(w), h) <= 1e-12, name
+        assert _rel(tf.freq_list(w.tolist()), h) <= 1e-12, name
+    # the load-time residual (plain floats) against the one scipy's responses give
+    h = {n: signal.freqs(getattr(d, n).num, getattr(d, n).den, worN=w)[1] for n in ("C1", "P1", "C2", "P2")}
+    ref = np.abs(h["C1"] * h["P1"] + h["C2"] * h["P2"] - 1.0)
+    res, w_at = complementary_residual(d, w)
+    assert abs(res - ref.max()) <= 1e-15
+    assert np.allclose(default_grid(p), np.logspace(np.log10(1e-3 / p.tau_f_s), np.log10(np.pi * p.rate_hz), 400),
+                       rtol=1e-13, atol=0)
+
+
+def test_a_tf_given_as_polynomials_is_still_discretised():
+    """Only analysis builds one (products of design TFs); factored by scipy, then the same closed form."""
+    d = design(TABLE1)
+    tf = TF(d.A.num, d.A.den)
+    assert tf.zpk is None
+    a, b = discretise(tf, 10.0).sections[0], discretise(d.A, 10.0).sections[0]
+    assert a.a1 == pytest.approx(b.a1, rel=1e-12) and a.b0 == pytest.approx(b.b0, rel=1e-12)
+    assert a.b1 == pytest.approx(b.b1, rel=1e-12)
+    with pytest.raises(ValueError, match="real poles"):
+        discretise(TF((1.0,), (1.0, 0.0, 1.0)), 10.0)                  # poles +-j
+
+
+# The depth-only Kalman filter (controller/estimator.py): F and Q of the white-jerk model are
+# closed form; the Riccati equation is solved by doubling in plain floats.
+
+def _scipy_kalman(rate_hz, noise_m, jerk):
+    """The gains as scipy gives them: cont2discrete (ZOH) and solve_discrete_are."""
+    from scipy import linalg
+    T = 1.0 / rate_hz
+    A = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [0.0, 0.0, 0.0]])
+    F = signal.cont2discrete((A, np.array([[0.0], [0.0], [1.0]]), np.eye(3), np.zeros((3, 1))), T, method="zoh")[0]
+    Q = jerk * jerk * np.array([[T ** 5 / 20, T ** 4 / 8, T ** 3 / 6], [T ** 4 / 8, T ** 3 / 3, T ** 2 / 2],
+                                [T ** 3 / 6, T ** 2 / 2, T]])
+    H, R = np.array([[1.0, 0.0, 0.0]]), np.array([[noise_m * noise_m]])
+    P = linalg.solve_discrete_are(F.T, H.T, Q, R)
+    return F, (P @ H.T / (H @ P @ H.T + R))[:, 0]
+
+
+def _exact_kalman(rate_hz, noise_m, jerk, digits=50, tol=1e-30):
+    """The steady-state gain in 50-digit decimals: the plain Riccati recursion run until it stops moving
+    (a different algorithm from the doubling, so an independent reference)."""
+    from decimal import Decimal as D, localcontext
+    with localcontext() as ctx:
+        ctx.prec = digits
+        T, q, r = D(1) / D(rate_hz), D(jerk) ** 2, D(noise_m) ** 2
+        F = [[D(1), T, T * T / 2], [D(0), D(1), T], [D(0), D(0), D(1)]]
+        Q = [[q * T ** 5 / 20, q * T ** 4 / 8, q * T ** 3 / 6], [q * T ** 4 / 8, q * T ** 3 / 3, q * T ** 2 / 2],
+             [q * T ** 3 / 6, q * T ** 2 / 2, q * T]]
+        P = [row[:] for row in Q]
+        k = [D(0)] * 3
+        for _ in range(200_000):
+            s = P[0][0] + r
+            k_new = [P[i][0] / s for i in range(3)]
+            if max(abs(k_new[i] - k[i]) / abs(k_new[i]) for i in range(3)) < tol:
+                break
+            k = k_new
+            Pp = [[P[i][j] - k[i] * P[0][j] for j in range(3)] for i in range(3)]    # (I - K H) P
+            FP = [[sum(F[i][m] * Pp[m][j] for m in range(3)) for j in range(3)] for i in range(3)]
+            P = [[sum(FP[i][m] * F[j][m] for m in range(3)) + Q[i][j] for j in range(3)] for i in range(3)]
+        return [float(x) for x in k_new]
+
+
+KF_NOISE_M = (0.0005, 0.002, 0.01)       # around the default 2 mm (a Bar30)
+KF_JERK = (0.1, 0.5, 2.5)                # around the default 0.5 m/s^3/sqrt(Hz)
+
+
+@pytest.mark.parametrize("fs", CF_RATES_HZ)
+def test_kalman_gains_are_scipys(fs):
+    """F and the gains against scipy to 1e-12.  Where they differ by more, scipy's Schur solver is the
+    one that lost digits on this badly scaled equation: the doubling must be within 1e-13 of a 50-digit
+    solution, and nearer to it than scipy."""
+    from controller.estimator import kalman_gains
+    for noise in KF_NOISE_M:
+        for jerk in KF_JERK:
+            (T, T2), k = kalman_gains(fs, noise, jerk)
+            F, k_ref = _scipy_kalman(fs, noise, jerk)
+            assert abs(T - F[0, 1]) <= 1e-12 * F[0, 1] and abs(T2 - F[0, 2]) <= 1e-12 * F[0, 2]
+            err = _rel(k, k_ref)
+            if err > 1e-12:
+                exact = _exact_kalman(fs, noise, jerk)
+                mine, scipys = _rel(k, exact), _rel(k_ref, exact)
+                assert mine <= 1e-13 and mine < scipys, (fs, noise, jerk, err, mine, scipys)
+
+
+@settings(max_examples=40, deadline=None)
+@given(rate=st.floats(1.0, 1000.0), noise=st.floats(1e-6, 10.0), jerk=st.floats(1e-6, 1e3))
+def test_kalman_gains_solve_the_riccati_equation_over_the_config_ranges(rate, noise, jerk):
+    """Anywhere the config allows: the gain is the fixed point of one Riccati step (to rounding),
+    and the filter is stable (poles of F - K H F inside the unit circle)."""
+    from controller.estimator import kalman_gains
+    (T, T2), k = kalman_gains(rate, noise, jerk)
+    F = np.array([[1.0, T, T2], [0.0, 1.0, T], [0.0, 0.0, 1.0]])
+    Q = jerk * jerk * np.array([[T ** 5 / 20, T ** 4 / 8, T ** 3 / 6], [T ** 4 / 8, T ** 3 / 3, T ** 2 / 2],
+                                [T ** 3 / 6, T ** 2 / 2, T]])
+    H, R = np.array([[1.0, 0.0, 0.0]]), noise * noise
+    # P from K: the a posteriori covariance is (I - K H) P; one step of the recursion must give P back
+    K = np.array(k)[:, None]
+    # P solves P = F (I - K H) P F' + Q for this fixed K: a linear (Stein) equation in P's 9 entries
+    Acl = F @ (np.eye(3) - K @ H)
+    M = np.eye(9) - np.kron(Acl, F)
+    P = np.linalg.solve(M, Q.reshape(9)).reshape(3, 3)
+    k_again = (P @ H.T / (H @ P @ H.T + R))[:, 0]
+    assert np.allclose(k_again, k, rtol=1e-8, atol=0)
+    assert np.all(np.abs(np.linalg.eigvals(F - K @ H @ F)) < 1.0)

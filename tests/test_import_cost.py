@@ -1,0 +1,108 @@
+"""What the daemon loads: no scipy or matplotlib on its path, CAN and Zenoh libraries only when configured.
+
+The daemon's start-up time and memory are mostly its imports (scipy.signal
+alone is about 100 MB resident), so this checks behaviour, not timing:
+in a fresh interpreter, import bridge.cli and bridge.daemon, load each
+shipped daemon config, build and step its controller, and look at
+sys.modules.  scipy and matplotlib must never be there; cantools and can
+only for a config that uses CAN, zenoh only for one that enables Zenoh.
+"""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from bridge.daemon_config import SCHEMA
+
+ROOT = Path(__file__).resolve().parent.parent
+DAEMON_SECTIONS = {s.name for s in SCHEMA}
+NEVER = ("scipy", "matplotlib")
+
+
+def _daemon_configs() -> list[Path]:
+    """config/*.toml that are daemon configs: every table one of the daemon's sections."""
+    out = []
+    for p in sorted((ROOT / "config").glob("*.toml")):
+        with p.open("rb") as f:
+            tables = set(tomllib.load(f))
+        if tables and tables <= DAEMON_SECTIONS:
+            out.append(p)
+    return out
+
+
+CONFIGS = _daemon_configs()
+
+_PROBE = """
+import json, sys
+import bridge.cli, bridge.daemon, bridge.flightlog
+from bridge.daemon_config import DaemonConfig
+from bridge.setpoint import Setpoint
+from controller import make_controller
+cfg = DaemonConfig(sys.argv[1])
+ctrl = make_controller(cfg.controller)
+Setpoint(cfg)
+for _ in range(3):
+    ctrl.step(5.0, 4.0)
+ctrl.retune(cfg.controller)
+uses_can = cfg["depth"]["source"] == "CAN" or cfg["outputs"]["actuators"] == "can"
+print(json.dumps({"modules": sorted({m.split(".")[0] for m in sys.modules}), "can": uses_can,
+                  "zenoh": bool(cfg["zenoh"]["enabled"])}))
+"""
+
+# Every option beyond the paper at once (each controller class, every estimator and filter).
+_PROBE_OPTIONS = """
+import json, sys
+import bridge.daemon
+from controller import make_controller
+from controller.design import ControllerParams
+base = ControllerParams()
+for p in (base, base.with_(allocation="thrusters-only"), base.with_(law="ardusub"),
+          base.with_(law="ardusub", pwm_quantiser="sigma-delta"),
+          base.with_(allocation="applied", pwm_quantiser="sigma-delta", ballast_quantiser="sigma-delta",
+                     ballast_min_on_s=1.0, ballast_min_off_s=1.0, tank_design="integrating", tau_f_s=2.0,
+                     feedforward="adaptive", ff_filter_s=0.5, damping_n_s_m=5.0, damping_schedule="match",
+                     pi_schedule="match", depth_filter="model", depth_delay_s=0.2, preview="setpoint",
+                     tank_initial_kg=0.1),
+          base.with_(feedforward="model", damping_n_s_m=5.0, rate_hz=400.0)):
+    c = make_controller(p)
+    for _ in range(50):
+        c.step(5.0, 4.0)
+    c.retune(p)
+print(json.dumps({"modules": sorted({m.split(".")[0] for m in sys.modules})}))
+"""
+
+
+def _probe(code: str, *args: str) -> dict:
+    r = subprocess.run([sys.executable, "-c", code, *args], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def test_the_shipped_daemon_configs_are_found():
+    names = {p.name for p in CONFIGS}
+    assert {"bridge.toml", "bridge-can.toml", "bridge-zenoh.toml"} <= names
+    assert "vehicle.toml" not in names
+
+
+@pytest.mark.parametrize("cfg", CONFIGS, ids=[p.name for p in CONFIGS])
+def test_the_daemon_path_loads_no_scipy_and_no_unused_bus_library(cfg):
+    r = _probe(_PROBE, str(cfg))
+    mods = set(r["modules"])
+    assert "bridge" in mods and "controller" in mods          # the probe did import the daemon
+    for m in NEVER:
+        assert m not in mods, f"{cfg.name}: {m} imported on the daemon's path"
+    if not r["can"]:
+        assert "cantools" not in mods and "can" not in mods, f"{cfg.name} uses no CAN but loaded its library"
+    if not r["zenoh"]:
+        assert "zenoh" not in mods, f"{cfg.name} has Zenoh off but loaded it"
+
+
+def test_no_controller_option_loads_scipy():
+    mods = set(_probe(_PROBE_OPTIONS)["modules"])
+    for m in NEVER + ("cantools", "can", "zenoh"):
+        assert m not in mods, f"{m} imported by building a controller"
