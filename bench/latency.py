@@ -42,17 +42,22 @@ from sim import sitl  # noqa: E402
 LEGS = ("in", "wait", "tick", "out", "end_to_end")
 
 
-def _send_log(path: Path):
+def _send_log(path: Path, source: str = "SCALED_PRESSURE2"):
+    """Send times of the daemon's depth source (a MAVLink message, "sample" in lockstep, or "CAN")
+    and of the thruster commands received."""
     depth, cmd = [], []
     with open(path, newline="") as f:
         for r in csv.DictReader(f):
-            (depth if r["kind"] == "depth" else cmd).append(float(r["mono_s"]))
+            if r["kind"] == "cmd":
+                cmd.append(float(r["mono_s"]))
+            elif r["message"] in (source, "sample"):
+                depth.append(float(r["mono_s"]))
     return np.array(depth), np.array(cmd)
 
 
-def join(send_log: Path, trace: Path) -> dict[str, np.ndarray]:
+def join(send_log: Path, trace: Path, source: str = "SCALED_PRESSURE2") -> dict[str, np.ndarray]:
     """Per-tick legs in seconds, for the ticks that used a sample and whose command was received."""
-    sent, cmds = _send_log(send_log)
+    sent, cmds = _send_log(send_log, source)
     tr = sitl.read_trace(trace)
     ok = np.isfinite(tr["sample_rx_mono_s"]) & np.isfinite(tr["depth_m"])
     rx, start, tx = tr["sample_rx_mono_s"][ok], tr["start_mono_s"][ok], tr["tx_mono_s"][ok]
@@ -92,7 +97,7 @@ def run_case(bus: str, duration_s: float, tmp: Path, rate_hz: float = 10.0, sens
         sitl.stop(vehicle)
     if r.returncode != 0:
         raise RuntimeError(f"latency {bus}: depth-bridge exited {r.returncode}")
-    legs = join(send_log, trace)
+    legs = join(send_log, trace, "CAN" if bus == "can" else "SCALED_PRESSURE2")
     st = json.loads(stats.read_text())
     out = {"bus": bus, "rate_hz": rate_hz, "sensor_hz": sensor_hz, "duration_s": duration_s,
            "ticks_joined": int(len(legs["end_to_end"])), "ticks": st["ticks"], "overruns": st["overruns"]}

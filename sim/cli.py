@@ -131,8 +131,11 @@ def build_parser() -> argparse.ArgumentParser:
     co.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     co.set_defaults(func=cmd_compare)
 
-    ve = sub.add_parser("vehicle", help="the SITL vehicle: a simulated ArduSub autopilot and heave plant over MAVLink 2")
-    ve.add_argument("--config", help="vehicle TOML file (default config/vehicle.toml); [sitl] configures the autopilot")
+    ve = sub.add_parser("vehicle", help="the SITL vehicle: a simulated ArduSub autopilot (as ArduSub behaves by "
+                                        "default: boots disarmed, Sub's stream rates, failsafes) and heave plant "
+                                        "over MAVLink 2")
+    ve.add_argument("--config", help="vehicle TOML file (default config/vehicle.toml); [sitl] configures the autopilot "
+                                     "(every ArduSub behaviour has a switch there)")
     ve.add_argument("--endpoint", help="MAVLink endpoint, udpin:HOST:PORT or udpout:HOST:PORT (default: [sitl] endpoint)")
     ve.add_argument("--speedup", type=_vehicle_arg("positive_float"), default=1.0, metavar="N",
                     help="simulated time runs N times faster than the wall clock (default 1)")
@@ -143,14 +146,17 @@ def build_parser() -> argparse.ArgumentParser:
                          "heartbeat-loss, depth-nan, depth-stuck")
     ve.add_argument("--duration", type=_vehicle_arg("positive_float"), metavar="S",
                     help="stop after S simulated seconds (default: run until SIGINT/SIGTERM)")
-    ve.add_argument("--json", metavar="FILE", help="write a summary (final state, commands, counters) at exit")
+    ve.add_argument("--json", metavar="FILE", help="write a summary (final state, commands, counters; the "
+                                                   "autopilot's armed state, mode, stream intervals, failsafe "
+                                                   "events and STATUSTEXTs) at exit")
     ve.add_argument("--trace", metavar="FILE", help="write the true state as CSV, one row per physics step "
                                                     "(per command tick in lockstep)")
     ve.add_argument("--signing-key-file", metavar="FILE",
                     help="MAVLink 2 signing: sign what the vehicle sends and ignore (count) every unsigned or "
                          "wrongly signed command; the file (mode 600) holds 64 hex digits or a passphrase")
     ve.add_argument("--send-log", metavar="FILE",
-                    help="write a CSV row per depth message sent and per thruster command received, with the "
+                    help="write a CSV row per depth message sent (SCALED_PRESSURE2, GLOBAL_POSITION_INT, the CAN "
+                         "depth frame; its type in the last column) and per thruster command received, with the "
                          "monotonic clock (the latency benchmark joins it with the daemon's trace)")
     ve.add_argument("--initial-depth", type=_vehicle_arg("nonnegative_float"), metavar="M",
                     help="initial depth (default: [sitl] initial_depth_m, or the scenario's)")
@@ -176,6 +182,9 @@ def build_parser() -> argparse.ArgumentParser:
     ve.add_argument("--can-channel", metavar="CH", help="CAN channel (default: the [can] channel)")
     ve.add_argument("--can-thrust", default="mean", metavar="mean|SIGNAL",
                     help="the 1-DoF plant's thrust from the jets: their mean (default) or one jet's signal (e.g. Bow)")
+    ve.add_argument("--sitl", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a [sitl] key of the vehicle file (repeatable; VALUE as in TOML), e.g. "
+                         "armed_at_boot=true, mode_at_boot=ALT_HOLD, stream_defaults=sensor, fs_pilot_input=0")
     ve.add_argument("--verbose", "-v", action="store_true", help="log more (every thruster change, resends, ...)")
     ve.set_defaults(func=cmd_vehicle)
 

@@ -116,17 +116,13 @@ def read_trace(path: Path) -> dict[str, np.ndarray]:
     return cols
 
 
-def from_first_sample(trace: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """The daemon's trace from its first tick with a valid depth sample on.
+def from_first_control(trace: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The daemon's trace from its first tick in control (its force command computed) on.
 
-    Started beside the vehicle, the daemon ticks (neutral) for a few periods
-    before the first sample arrives; the mission, and the setpoint profile,
-    start at that sample.
+    Started beside the vehicle, the daemon ticks (neutral) until it has a valid
+    sample, the depth source checked and the vehicle armed in a direct-heave mode;
+    the mission, and the setpoint profile, start at that tick.
     """
-    ok = np.flatnonzero(np.isfinite(trace["depth_m"]))
-    i = int(ok[0]) if ok.size else len(trace["depth_m"])
+    ok = np.flatnonzero(np.isfinite(trace["u_c_n"]))
+    i = int(ok[0]) if ok.size else len(trace["u_c_n"])
     return {k: v[i:] for k, v in trace.items()}
-
-
-def finite_or(x: float, default: float) -> float:
-    return x if math.isfinite(x) else default

@@ -1,23 +1,30 @@
 """depth-sim vehicle: a software-in-the-loop ArduSub autopilot plus the heave plant, over MAVLink 2.
 
-The simulated autopilot speaks ArduSub's conventions (shared/notes/ardusub-mavlink.md)
-and encodes everything with ``bridge.mavlink_link``, the codec the daemon uses:
+The autopilot is sim/autopilot.py (arming, modes, parameters, failsafes, streams,
+relays and servos, its own depth hold: a real ArduSub's defaults, each with a [sitl]
+switch).  This module is the rest of the vehicle: the heave plant, the depth sensor
+([sitl] sensor_rate_hz, noise, resolution, delay), the link (impairments, signing),
+the CAN side, and the loops that drive them in simulated time.  Everything is
+encoded with ``bridge.mavlink_link``, the codec the daemon uses.
 
-* HEARTBEAT (MAV_TYPE_SUBMARINE, MAV_AUTOPILOT_ARDUPILOTMEGA) at 1 Hz;
-* SCALED_PRESSURE2 (press_abs in hPa), GLOBAL_POSITION_INT (relative_alt in mm, up
-  positive; vz in cm/s, down positive) and SERVO_OUTPUT_RAW at [sitl] sensor_rate_hz;
-* RC_CHANNELS_OVERRIDE honoured only from the GCS sysid and addressed to this sysid;
-  the first thruster channel drives the plant's pwm_cmd; neutral after
-  override_timeout_s without an override;
-* COMMAND_LONG DO_SET_RELAY (valve/pump relays) and DO_SET_SERVO (ballast servo) set
-  the ballast command (the most recent wins); every addressed COMMAND_LONG is ACKed.
+Out go the HEARTBEAT (1 s, and at once after a mode change), the autopilot's answers
+(COMMAND_ACK, STATUSTEXT, PARAM_VALUE, ...) and the stream messages of
+sim/autopilot.py's STREAMED at the intervals in force (Sub's: SCALED_PRESSURE2 2 Hz,
+GLOBAL_POSITION_INT 3 Hz, ...), each with the newest delivered reading and stamped at
+its send time.  [sitl] stream_defaults = "sensor" is the old model: SCALED_PRESSURE2 +
+GLOBAL_POSITION_INT per delivered reading (stamped at delivery), SERVO_OUTPUT_RAW per
+sample, whatever is asked.  The link impairments ([sitl] depth_loss, depth_jitter_s,
+depth_duplicate) apply to each depth message (to each pair in the old model).
 
-Two ways to run:
+The plant's thrust is the autopilot's thruster output read through [sitl]
+thrust_above_1500 (ArduSub's frame, "up": percent = -(us - 1500) / 4, positive down).
+CAN thruster commands (VehicleCan) are a separate thruster controller, not gated by
+arming or mode: while fresh they drive the plant instead of the autopilot.
 
 Free-running (default).  Simulated time is ``(monotonic() - t0) * speedup``.  Every
-periodic event (physics step, sensor sample, delayed send, heartbeat, override
-timeout) sits on its own grid of simulated time (k / rate, never accumulated) and the
-loop catches up on all events due, in time order, before reading the link.
+periodic event (physics step, sensor sample, delayed delivery, stream message) sits on
+its own grid of simulated time and the loop catches up on all events due, in time
+order, before reading the link.  The autopilot's timers run at every physics step.
 
 Lockstep (``--lockstep RATE_HZ``).  Time does not run on the clock.  Protocol:
 
@@ -27,11 +34,12 @@ Lockstep (``--lockstep RATE_HZ``).  Time does not run on the clock.  Protocol:
    every 0.2 s wall until the first command tick.
 3. A command tick is an RC_CHANNELS_OVERRIDE from the GCS sysid addressed to this
    sysid (whatever its channel values).  On each one, in arrival order: the override
-   is applied (relay/servo commands that arrived before it are already applied), the
-   plant advances by exactly 1/RATE_HZ (in n = round(physics_rate_hz / RATE_HZ)
-   physics steps of 1/(RATE_HZ n)), and one SCALED_PRESSURE2 + GLOBAL_POSITION_INT
-   with the exact new depth (no noise, resolution or delay) and time_boot_ms =
-   round(ticks / RATE_HZ * 1000) goes out, followed by a SERVO_OUTPUT_RAW.
+   is applied (commands before it, arming included, are already applied), the plant
+   advances by exactly 1/RATE_HZ (n = round(physics_rate_hz / RATE_HZ) steps of
+   1/(RATE_HZ n)) with the autopilot's output at the tick's start, and one
+   SCALED_PRESSURE2 + GLOBAL_POSITION_INT with the exact new depth (no noise,
+   resolution or delay) and time_boot_ms = round(ticks / RATE_HZ * 1000) goes out,
+   then a SERVO_OUTPUT_RAW.  The autopilot's depth loop runs once per tick.
 4. If no tick has arrived for 0.5 s wall since the last sample went out, the last
    sample is re-sent unchanged (same time_boot_ms), and again every 0.5 s.
 5. Fault windows count simulated seconds since the first tick (no fault before it).
@@ -60,22 +68,20 @@ import numpy as np
 
 from bridge.clock import Clock
 from bridge.config import ConfigError
-from bridge.mavlink_link import (EndpointError, SigningKeyError, load_signing_key, setup_signing, is_datagram, recv_datagram, ballast_to_servo_us, connect, depth_to_pressure_hpa,
-                                 depth_to_relative_alt_mm, link_fd, mavlink, relays_to_ballast,
-                                 servo_us_to_ballast, us_to_pwm_pct)
+from bridge.mavlink_link import (EndpointError, SigningKeyError, connect, is_datagram, link_fd, load_signing_key,
+                                 recv_datagram, relays_to_ballast, servo_us_to_ballast, setup_signing)
+from .autopilot import DEPTH_MESSAGES, HANDLED_TYPES, Autopilot, DepthReading
 from .plant import HeavePlant, PlantState, VehicleParams
 
 log = logging.getLogger("depth-sim.vehicle")
 
 FAULT_KINDS = ("depth-dropout", "heartbeat-loss", "depth-nan", "depth-stuck")
-RC_IGNORE = 65535
-RC_RELEASE_HIGH = 65534           # channels 9-18: UINT16_MAX-1 releases, 0 and UINT16_MAX ignore
-PWM_MIN_US, PWM_MAX_US = 1100, 1900
-HEARTBEAT_PERIOD_S = 1.0
-ARDUSUB_MODE_MANUAL = 19
+HEARTBEAT_PERIOD_S = 1.0          # lockstep: wall-clock heartbeat period
 TRACE_COLUMNS = ("t_s", "depth_m", "heave_m_s", "tank_kg", "pwm_cmd", "ballast_cmd")
+# MAVLink 2 signing on: besides the commands bridge.mavlink_link always refuses unsigned,
+# these change what the vehicle does and are refused unsigned too.
+SIGNED_ONLY = frozenset({"SET_MODE", "REQUEST_DATA_STREAM"})
 _NUMBER = re.compile(r"\d+(?:\.\d*)?|\.\d+")
-
 
 class OutputError(ValueError):
     """An output file (--json, --trace) that cannot be written."""
@@ -169,10 +175,6 @@ class VehicleOptions:
     signing_key_file: str | None = None    # MAVLink 2 signing: sign everything, obey only signed commands
 
 
-def _as_int(x: float) -> int | None:
-    if not math.isfinite(x) or x != int(x):
-        return None
-    return int(x)
 
 
 class SimVehicle:
@@ -185,6 +187,7 @@ class SimVehicle:
     MAX_EVENTS_PER_PASS = 20000         # catch-up bound, so the link is still read when far behind
     LOCKSTEP_PRESTART_REPEAT_S = 0.2
     LOCKSTEP_RESEND_S = 0.5
+    SENSOR_MODE_MESSAGES = ("SCALED_PRESSURE2", "GLOBAL_POSITION_INT", "SERVO_OUTPUT_RAW")
 
     def __init__(self, vp: VehicleParams, sitl: dict[str, Any], options: VehicleOptions | None = None):
         self.vp = vp
@@ -196,7 +199,7 @@ class SimVehicle:
         if opt.lockstep_hz is not None and not opt.lockstep_hz > 0:
             raise ValueError(f"lockstep rate {opt.lockstep_hz!r} must be > 0")
         self.endpoint = opt.endpoint or s["endpoint"]
-        self.sysid, self.compid, self.gcs_sysid = s["system_id"], s["component_id"], s["gcs_system_id"]
+        self.sysid, self.compid = s["system_id"], s["component_id"]
         self.sensor_rate = float(s["sensor_rate_hz"])
         self.phys_rate = float(s["physics_rate_hz"])
         self.phys_dt = 1.0 / self.phys_rate
@@ -205,7 +208,13 @@ class SimVehicle:
         self.channels = list(s["thruster_channels"])
         if not self.channels:
             raise ConfigError("[sitl] thruster_channels must name at least one RC channel")
-        self.override_timeout = s["override_timeout_s"]
+        if s["ballast_servo"] in self.channels:
+            raise ConfigError(f"[sitl] ballast_servo = {s['ballast_servo']} is also a thruster channel")
+        if s["valve_relay"] == s["pump_relay"]:
+            raise ConfigError(f"[sitl] valve_relay and pump_relay are both relay {s['valve_relay']}")
+        # PWM percent (positive down) per microsecond above 1500 on the thruster outputs
+        self.pct_per_us = -0.25 if s["thrust_above_1500"] == "up" else 0.25
+        self.can_timeout_s = s["override_timeout_s"]
         self.valve_relay, self.pump_relay, self.ballast_servo = s["valve_relay"], s["pump_relay"], s["ballast_servo"]
         self.servo_levels = (s["servo_eject_us"], s["servo_stop_us"], s["servo_inject_us"])
         depth0 = s["initial_depth_m"] if opt.initial_depth_m is None else opt.initial_depth_m
@@ -227,20 +236,22 @@ class SimVehicle:
         if self.lockstep and (self.link_loss or self.link_jitter_s or self.link_dup):
             raise ValueError("[sitl] depth_loss, depth_jitter_s and depth_duplicate impair the free-running link; "
                              "lockstep sends every sample exactly: set them to 0 or run free (--speedup)")
+        self.sensor_streams = s["stream_defaults"] == "sensor" and not self.lockstep
+        # The autopilot's depth loop runs on every delivered reading; lockstep and the
+        # "sensor" model send their depth messages at a fixed period, whatever is asked.
+        loop_rate = float(opt.lockstep_hz) if self.lockstep else self.sensor_rate
+        fixed = ({n: 1.0 / loop_rate for n in self.SENSOR_MODE_MESSAGES}
+                 if self.lockstep or self.sensor_streams else {})
+        self.ap = Autopilot(s, vp.rho_kg_m3, vp.g_m_s2, loop_rate, fixed)
         self.can: VehicleCan | None = None
         if opt.can is not None:
             if self.lockstep and opt.can.roles:
                 raise ValueError("--lockstep works over MAVLink only: drop --can, or run free (--speedup)")
             self.can = VehicleCan(self, opt.can)
 
-        # applied commands
+        # applied to the plant
         self.pwm = 0                     # thruster, percent, positive down
-        self.override_active = False
-        self.override_t = 0.0            # simulated time of the last override that set the thruster
-        self.valve_on = False
-        self.pump_on = False
-        self.servo_us: int | None = None
-        self.ballast_source = "none"     # "relay" | "servo": the most recent command
+        self.ballast_source = "none"     # "relay" | "servo" | "can": the most recent command
         self.ballast = 0
 
         # counters
@@ -266,18 +277,18 @@ class SimVehicle:
         self.clock: Clock | None = None
         self._n_phys = 0
         self._n_sample = 0
-        self._n_hb = 0
+        self._next_stream: dict[str, float] = {}   # stream message -> simulated time it is next due
         self._delayq: collections.deque = collections.deque()
-        self._netq: list = []             # heap of (t_arrive, seq, t_stamp, depth, heave, nan): messages in flight
+        self._netq: list = []             # heap of (t_arrive, seq, key, t_stamp, msgs, depth): depth messages in flight
         self._net_seq = 0
-        self._max_stamp_ms = -1           # the newest stamp sent: what a later one is compared with
+        self._max_stamp_ms: dict[str, int] = {}   # per depth message: the newest stamp sent
         self._send_log = None
         self._n_depth_msgs = 0
         self._n_cmds = 0
         self._stuck: dict[int, tuple[float, float]] = {}
         # lockstep
         self._ticks = 0
-        self._last_sample: tuple[float, float, float, bool, bool] | None = None
+        self._last_sample: tuple[float, DepthReading, bool] | None = None
 
     # -- life cycle ----------------------------------------------------------------
 
@@ -297,7 +308,7 @@ class SimVehicle:
                 self._send_log = open(self.opt.send_log_path, "w")
             except OSError as e:
                 raise OutputError(f"cannot write the send log {self.opt.send_log_path}: {e.strerror or e}") from None
-            self._send_log.write("kind,n,stamp_ms,depth_m,peer,mono_s\n")
+            self._send_log.write("kind,n,stamp_ms,depth_m,peer,mono_s,message\n")
         if self.opt.json_path:
             parent = Path(self.opt.json_path).resolve().parent
             if not parent.is_dir():
@@ -312,7 +323,7 @@ class SimVehicle:
         if key is not None:
             # As ArduPilot with signing on: every command must be signed with our key;
             # unsigned telemetry (a heartbeat) is still read.  The key is never logged.
-            setup_signing(conn, key, lambda name: True, self._refused_unsigned)
+            setup_signing(conn, key, lambda name: name not in SIGNED_ONLY, self._refused_unsigned)
             del key
         if self.can is not None:
             try:
@@ -349,12 +360,17 @@ class SimVehicle:
             log.warning("--speedup %g has no effect in lockstep: time advances per command tick", self.opt.speedup)
         mode = (f"lockstep at {self.opt.lockstep_hz:g} Hz per command tick" if self.lockstep
                 else f"free-running at speedup {self.opt.speedup:g}")
+        ap_ = self.ap
         log.info("vehicle %d/%d on %s, %s; sensors %g Hz, physics %g Hz; depth %.3f m, tank %.1f g, "
                  "net buoyancy %.1f g%s%s", self.sysid, self.compid, self.endpoint, mode, self.sensor_rate,
                  self.phys_rate, self.initial["depth_m"], self.initial["tank_kg"] * 1e3,
                  self.vp.net_buoyancy_kg * 1e3,
                  f", duration {self.opt.duration_s:g} s" if self.opt.duration_s else "",
                  ("; faults " + ", ".join(map(str, self.opt.faults))) if self.opt.faults else "")
+        log.info("autopilot %s in %s, GCS sysid %d; streams %s; FS_PILOT_INPUT %d, FS_GCS_ENABLE %d",
+                 "armed" if ap_.armed else "disarmed", self.sitl["mode_at_boot"], ap_.gcs_sysid,
+                 "at the sensor rate (old model)" if self.sensor_streams else "as ArduSub's",
+                 self.sitl["fs_pilot_input"], self.sitl["fs_gcs_enable"])
         try:
             if self.lockstep:
                 self._run_lockstep()
@@ -389,10 +405,11 @@ class SimVehicle:
             except OSError as e:
                 log.error("cannot write the summary %s: %s", self.opt.json_path, e)
         st = self.plant.state
-        log.info("stopped (%s) at t = %.3f s: depth %.3f m, heave %+.3f m/s, tank %.2f g; %d overrides, "
+        c = self._counters()
+        log.info("stopped (%s) at t = %.3f s: depth %.3f m, heave %+.3f m/s, tank %.2f g; %s in %s; %d overrides, "
                  "%d commands, %d ignored, %d bad packets", self.exit_reason, st.t_s, st.depth_m, st.heave_m_s,
-                 st.tank_kg * 1e3, self.counts["overrides_received"], self.counts["commands_acked"],
-                 sum(self.ignored.values()), self.counts["bad_packets"])
+                 st.tank_kg * 1e3, "armed" if self.ap.armed else "disarmed", self.ap.summary()["flight_mode"],
+                 c["overrides_received"], c["commands_acked"], sum(c["ignored"].values()), c["bad_packets"])
         if self.conn is not None:
             try:
                 self.conn.close()
@@ -405,9 +422,28 @@ class SimVehicle:
                 pass
         self._wake_r = self._wake_w = -1
 
+    # the summary's counters: from the autopilot, and from the vehicle (link, sensor, CAN)
+    AP_COUNTERS = ("overrides_received", "overrides_other_target", "override_values_ignored", "override_expiries",
+                   "manual_control_received", "gcs_heartbeats_received", "commands_acked", "commands_accepted",
+                   "commands_denied", "commands_failed", "commands_unsupported", "arms", "disarms", "arm_refused",
+                   "mode_changes", "mode_refused", "params_set", "param_set_ignored", "message_intervals_set",
+                   "data_stream_requests", "statustexts_sent")
+    VEHICLE_COUNTERS = ("heartbeats_sent", "heartbeats_suppressed", "depth_samples_sent", "depth_samples_dropped",
+                        "depth_samples_resent", "depth_samples_lost", "depth_samples_duplicated",
+                        "depth_messages_late", "depth_messages_repeated", "servo_outputs_sent", "late_passes")
+
+    def _counters(self) -> dict[str, Any]:
+        c, a = self.counts, self.ap.counters
+        return {"messages_received": c["messages_received"], **{k: a[k] for k in self.AP_COUNTERS},
+                "override_timeouts": c["override_timeouts"] + a["override_timeouts"],
+                "command_ticks": self._ticks if self.lockstep else 0,
+                "ignored": dict(self.ignored) | dict(self.ap.ignored), "bad_packets": c["bad_packets"],
+                "other_messages": dict(self.by_type), **{k: c[k] for k in self.VEHICLE_COUNTERS},
+                "stream_messages_sent": dict(sorted((k[7:], v) for k, v in c.items() if k.startswith("stream:")))}
+
     def summary(self) -> dict[str, Any]:
         st = self.plant.state
-        c = self.counts
+        a = self.ap.summary()
         return {
             "mode": "lockstep" if self.lockstep else "free-running",
             "endpoint": self.endpoint,
@@ -420,42 +456,22 @@ class SimVehicle:
             "initial": dict(self.initial),
             "faults": [str(f) for f in self.opt.faults],
             "final": {"t_s": st.t_s, "depth_m": st.depth_m, "heave_m_s": st.heave_m_s,
-                            "tank_kg": st.tank_kg},
+                      "tank_kg": st.tank_kg},
+            "armed": a["armed"],
+            "flight_mode": a["flight_mode"],
             "applied": {
                 "pwm_cmd": self.pwm,
-                "thruster_us": self._thruster_us(),
-                "override_active": self.override_active,
+                "thruster_us": self.ap.motor_us(),
+                "override_active": self.ap.override_active,
+                "can_thrust_active": bool(self.can is not None and self.can.thr_active),
                 "ballast_cmd": self.ballast,
                 "ballast_source": self.ballast_source,
-                "valve_on": self.valve_on,
-                "pump_on": self.pump_on,
-                "ballast_servo_us": self._ballast_servo_us(),
+                "valve_on": self.ap.relay_on[self.valve_relay],
+                "pump_on": self.ap.relay_on[self.pump_relay],
+                "ballast_servo_us": self.ap.servo_out.get(self.ballast_servo, 0),
             },
-            "counters": {
-                "messages_received": c["messages_received"],
-                "overrides_received": c["overrides_received"],
-                "override_values_ignored": c["override_values_ignored"],
-                "override_timeouts": c["override_timeouts"],
-                "command_ticks": self._ticks if self.lockstep else 0,
-                "commands_acked": c["commands_acked"],
-                "commands_accepted": c["commands_accepted"],
-                "commands_denied": c["commands_denied"],
-                "commands_unsupported": c["commands_unsupported"],
-                "ignored": dict(self.ignored),
-                "bad_packets": c["bad_packets"],
-                "other_messages": dict(self.by_type),
-                "heartbeats_sent": c["heartbeats_sent"],
-                "heartbeats_suppressed": c["heartbeats_suppressed"],
-                "depth_samples_sent": c["depth_samples_sent"],
-                "depth_samples_dropped": c["depth_samples_dropped"],
-                "depth_samples_resent": c["depth_samples_resent"],
-                "depth_samples_lost": c["depth_samples_lost"],
-                "depth_samples_duplicated": c["depth_samples_duplicated"],
-                "depth_messages_late": c["depth_messages_late"],
-                "depth_messages_repeated": c["depth_messages_repeated"],
-                "servo_outputs_sent": c["servo_outputs_sent"],
-                "late_passes": c["late_passes"],
-            },
+            "autopilot": a,
+            "counters": self._counters(),
             **({"can": self.can.summary()} if self.can is not None else {}),
         }
 
@@ -463,6 +479,9 @@ class SimVehicle:
 
     def _run_free(self) -> None:
         self.clock = clock = Clock(self.opt.speedup)
+        for name, iv in self.ap.intervals.items():
+            if iv > 0 and name not in self.ap.fixed_intervals:
+                self._next_stream[name] = 0.0
         dur = self.opt.duration_s
         while not self._stop:
             now = clock.now()
@@ -487,54 +506,67 @@ class SimVehicle:
 
     def _next_due(self) -> float:
         """The earliest event other than a physics step (physics is caught up lazily)."""
-        t = min(self._n_sample / self.sensor_rate, self._n_hb * HEARTBEAT_PERIOD_S)
+        t = self._n_sample / self.sensor_rate
+        if self._next_stream:
+            t = min(t, min(self._next_stream.values()))
         if self._delayq:
             t = min(t, self._delayq[0][0])
         if self._netq:
             t = min(t, self._netq[0][0])
-        if self.override_active:
-            t = min(t, self.override_t + self.override_timeout)
         return t
 
     def _advance_to(self, t: float) -> bool:
         """Handle every event due at or before simulated time t, in time order (ties:
-        physics, override timeout, sample, send, heartbeat).  False if the pass bound hit."""
+        physics, sample, delivery, link, stream messages).  False if the pass bound hit."""
         inf = math.inf
         pr, sr = self.phys_rate, self.sensor_rate
-        q, nq = self._delayq, self._netq
+        q, nq, streams = self._delayq, self._netq, self._next_stream
         for _ in range(self.MAX_EVENTS_PER_PASS):
             tp = (self._n_phys + 1) / pr
-            to = self.override_t + self.override_timeout if self.override_active else inf
             ts = self._n_sample / sr
             tq = q[0][0] if q else inf
             tn = nq[0][0] if nq else inf
-            th = self._n_hb * HEARTBEAT_PERIOD_S
-            te = min(tp, to, ts, tq, tn, th)
+            name, tm = min(streams.items(), key=lambda kv: kv[1]) if streams else (None, inf)
+            te = min(tp, ts, tq, tn, tm)
             if te > t:
                 return True
             if tp == te:
                 self._physics_step()
-            elif to == te:
-                self._override_timed_out(te)
             elif ts == te:
                 self._sample(te)
             elif tq == te:
-                self._send_delayed()
+                self._deliver()
             elif tn == te:
-                _, _, t_stamp, depth, heave, nan = heapq.heappop(nq)
-                self._send_depth(t_stamp, depth, heave, nan)
+                _, _, key, t_stamp, msgs, depth = heapq.heappop(nq)
+                self._send_depth(key, t_stamp, msgs, depth)
             else:
-                self._n_hb += 1
-                self._heartbeat(te)
+                iv = self.ap.intervals.get(name, 0.0)
+                if iv > 0:
+                    streams[name] = tm + iv
+                else:
+                    del streams[name]
+                self._send_stream(name, tm)
         return False
 
     def _physics_step(self) -> None:
         n = self._n_phys
+        t = n / self.phys_rate
+        self._send_out(self.ap.update(t), t)
+        if self.can is not None and self.can.thr_active and t >= self.can.thr_t + self.can_timeout_s:
+            self.can.timed_out(t, self.can_timeout_s)
+        self.pwm = self._plant_pwm()
         if self._trace is not None:
-            self._trace_row(n / self.phys_rate)
+            self._trace_row(t)
         self.plant.advance(self.phys_dt, self.ballast, self.pwm)
         self._n_phys = n + 1
         self.plant.state.t_s = self._n_phys / self.phys_rate     # no accumulated float drift
+
+    def _plant_pwm(self) -> float:
+        """What drives the thrusters: fresh CAN commands, else the autopilot's output."""
+        if self.can is not None and self.can.thr_active:
+            return self.can.pwm
+        pct = (self.ap.motor_us() - 1500) * self.pct_per_us
+        return int(pct) if float(pct).is_integer() else pct
 
     def _sample(self, ts: float) -> None:
         """Measure the depth at ts (noise, resolution, sensor faults) and queue it for ts + delay."""
@@ -548,18 +580,58 @@ class SimVehicle:
         depth, heave, nan = self._sensor_faults(ts, depth, heave)
         self._delayq.append((ts + self.delay_s, depth, heave, nan))
         while self._delayq and self._delayq[0][0] <= ts:
-            self._send_delayed()
-        self._send_servo_output(ts)
+            self._deliver()
+        if self.sensor_streams:
+            self._send_stream("SERVO_OUTPUT_RAW", ts)
+        if self.can is not None and not self._fault_active("heartbeat-loss", ts):
+            self.can.send_status()
 
-    def _send_delayed(self) -> None:
+    def _deliver(self) -> None:
+        """A reading reaches the autopilot (after the sensor delay); the CAN depth frame goes
+        out, and in the old "sensor" model its SCALED_PRESSURE2 + GLOBAL_POSITION_INT."""
         t_send, depth, heave, nan = self._delayq.popleft()
-        if self._fault_active("depth-dropout", t_send):
+        reading = DepthReading(t_send, depth, heave, nan)
+        self._send_out(self.ap.on_depth(reading), t_send)
+        dropped = self._fault_active("depth-dropout", t_send)
+        if self.can is not None and self.can.depth_on and not dropped:
+            self.can.send_depth(depth, nan)
+            if self._send_log is not None:
+                self._send_log.write(f"depth,{self._n_depth_msgs},{int(round(t_send * 1000.0))},{depth!r},1,"
+                                     f"{time.monotonic()!r},CAN\n")
+                self._n_depth_msgs += 1
+        if not self.sensor_streams:
+            return
+        if dropped:
             self.counts["depth_samples_dropped"] += 1
             return
-        self._to_link(t_send, depth, heave, nan)
+        msgs = [m for m in (self.ap.build(n, t_send, reading) for n in ("SCALED_PRESSURE2", "GLOBAL_POSITION_INT"))
+                if m is not None]
+        self._to_link("sample", t_send, msgs, depth)
 
-    def _to_link(self, t: float, depth: float, heave: float, nan: bool) -> None:
-        """The autopilot sends a depth message stamped t; the link may lose, delay or duplicate it."""
+    def _send_stream(self, name: str, t: float) -> None:
+        """A stream message falls due at t: built from the autopilot's state and newest reading."""
+        if name == "HEARTBEAT":
+            self._send_out([self.ap.heartbeat()], t)
+            return
+        if name in DEPTH_MESSAGES and self._fault_active("depth-dropout", t):
+            self.counts["depth_samples_dropped"] += 1
+            return
+        m = self.ap.build(name, t)
+        if m is None:
+            return
+        if name in DEPTH_MESSAGES:
+            r = self.ap.reading
+            self._to_link(name, t, [m], r.depth_m if r is not None else math.nan)
+            return
+        self.conn.mav.send(m)
+        self.counts["stream:" + name] += 1
+        if name == "SERVO_OUTPUT_RAW":
+            self.counts["servo_outputs_sent"] += 1
+
+    def _to_link(self, key: str, t: float, msgs: list, depth: float) -> None:
+        """Depth messages stamped t leave the autopilot; the link may lose, delay or duplicate them."""
+        if not msgs:
+            return
         rng = self.link_rng
         if self.link_loss and rng.random() < self.link_loss:
             self.counts["depth_samples_lost"] += 1
@@ -570,11 +642,11 @@ class SimVehicle:
             self.counts["depth_samples_duplicated"] += 1
         if not self.link_jitter_s:
             for _ in range(copies):
-                self._send_depth(t, depth, heave, nan)
+                self._send_depth(key, t, msgs, depth)
             return
         for _ in range(copies):
             heapq.heappush(self._netq, (t + float(rng.uniform(0.0, self.link_jitter_s)), self._net_seq,
-                                        t, depth, heave, nan))
+                                        key, t, msgs, depth))
             self._net_seq += 1
 
     # -- lockstep --------------------------------------------------------------------
@@ -590,7 +662,7 @@ class SimVehicle:
         while not self._stop:
             w = mono()
             if w >= next_hb:
-                self._heartbeat(self.sim_t)
+                self._send_out([self.ap.heartbeat()], self.sim_t)
                 next_hb += HEARTBEAT_PERIOD_S
                 if next_hb <= w:
                     next_hb = w + HEARTBEAT_PERIOD_S
@@ -604,8 +676,8 @@ class SimVehicle:
     def _tick(self) -> None:
         """One command tick: advance the plant by 1/RATE and send the new exact sample."""
         t0 = self._ticks / self._rate
-        if self.override_active and t0 >= self.override_t + self.override_timeout:
-            self._override_timed_out(t0)
+        self._send_out(self.ap.update(t0), t0)
+        self.pwm = self._plant_pwm()
         if self._trace is not None:
             self._trace_row(t0)
         for _ in range(self._nsub):
@@ -615,7 +687,9 @@ class SimVehicle:
         self.plant.state.t_s = t
         st = self.plant.state
         depth, heave, nan = self._sensor_faults(t, st.depth_m, st.heave_m_s)
-        self._last_sample = (t, depth, heave, nan, self._fault_active("depth-dropout", t))
+        reading = DepthReading(t, depth, heave, nan)
+        self._send_out(self.ap.on_depth(reading), t)
+        self._last_sample = (t, reading, self._fault_active("depth-dropout", t))
         self._send_sample(self._last_sample)
         self._next_send = time.monotonic() + self.LOCKSTEP_RESEND_S
         if self.opt.duration_s is not None and t >= self.opt.duration_s - 1e-9:
@@ -623,21 +697,25 @@ class SimVehicle:
 
     def _first_contact(self) -> None:
         st = self.plant.state
-        self._last_sample = (0.0, st.depth_m, st.heave_m_s, False, False)
+        reading = DepthReading(0.0, st.depth_m, st.heave_m_s, False)
+        self._send_out(self.ap.on_depth(reading), 0.0)
+        self._last_sample = (0.0, reading, False)
         self._send_sample(self._last_sample)
         self._next_send = time.monotonic() + self.LOCKSTEP_PRESTART_REPEAT_S
         log.info("peer heard: sending the initial sample until the first command tick")
 
     def _send_sample(self, sample, resend: bool = False) -> None:
-        t, depth, heave, nan, dropped = sample
+        t, reading, dropped = sample
         if resend:
             self.counts["depth_samples_resent"] += 1
             log.debug("no command tick for %.1f s: re-sending the sample of t = %.3f s", self.LOCKSTEP_RESEND_S, t)
         if dropped:
             self.counts["depth_samples_dropped"] += 1
         else:
-            self._send_depth(t, depth, heave, nan)
-        self._send_servo_output(t)
+            msgs = [m for m in (self.ap.build(n, t, reading) for n in ("SCALED_PRESSURE2", "GLOBAL_POSITION_INT"))
+                    if m is not None]
+            self._send_depth("sample", t, msgs, reading.depth_m)
+        self._send_stream("SERVO_OUTPUT_RAW", t)
 
     # -- faults ------------------------------------------------------------------------
 
@@ -669,69 +747,44 @@ class SimVehicle:
 
     # -- sending ---------------------------------------------------------------------------
 
-    def _send_depth(self, t: float, depth: float, heave: float, nan: bool) -> None:
-        """Send one depth message stamped t (SCALED_PRESSURE2 + GLOBAL_POSITION_INT, and the CAN frame)."""
+    def _send_out(self, msgs: list, t: float) -> None:
+        """Put the autopilot's answers on the link (a HEARTBEAT not during heartbeat-loss)."""
+        for m in msgs:
+            if m.get_type() == "HEARTBEAT":
+                if self._fault_active("heartbeat-loss", t):
+                    self.counts["heartbeats_suppressed"] += 1
+                    continue
+                self.counts["heartbeats_sent"] += 1
+            self.conn.mav.send(m)
+
+    def _send_depth(self, key: str, t: float, msgs: list, depth: float) -> None:
+        """Send depth messages stamped t (one sample's pair, or one stream message)."""
         mono = time.monotonic()             # before the send: the receiver may stamp it before we return
         ms = int(round(t * 1000.0)) & 0xFFFFFFFF
         # What a receiver that keeps the newest stamp will see: older (late) or the same (repeated).
-        if ms < self._max_stamp_ms:
+        newest = self._max_stamp_ms.get(key, -1)
+        if ms < newest:
             self.counts["depth_messages_late"] += 1
-        elif ms == self._max_stamp_ms:
+        elif ms == newest:
             self.counts["depth_messages_repeated"] += 1
         else:
-            self._max_stamp_ms = ms
-        press = math.nan if nan else depth_to_pressure_hpa(depth, self.surface_hpa, self.vp.rho_kg_m3,
-                                                            self.vp.g_m_s2)
-        rel = max(-2**31, min(2**31 - 1, depth_to_relative_alt_mm(depth)))
-        vz = max(-32768, min(32767, int(round(heave * 100.0))))
+            self._max_stamp_ms[key] = ms
         mav = self.conn.mav
-        mav.scaled_pressure2_send(ms, press, 0.0, 1500, 0)
-        mav.global_position_int_send(ms, 0, 0, 0, rel, 0, 0, vz, 0)
-        if self.can is not None and self.can.depth_on:
-            self.can.send_depth(depth, nan)
+        for m in msgs:
+            mav.send(m)
+            self.counts["stream:" + m.get_type()] += 1
         self.counts["depth_samples_sent"] += 1
-        if self._send_log is not None:
+        if self._send_log is not None and key != "VFR_HUD":
             # peer 0: no MAVLink peer heard yet, so the UDP message went nowhere (CAN frames still did)
-            self._send_log.write(f"depth,{self._n_depth_msgs},{ms},{math.nan if nan else depth!r},"
-                                 f"{int(self.heard_peer)},{mono!r}\n")
+            self._send_log.write(f"depth,{self._n_depth_msgs},{ms},{depth!r},{int(self.heard_peer)},{mono!r},"
+                                 f"{key}\n")
         self._n_depth_msgs += 1
 
     def log_command(self) -> None:
         """A thruster command arrived (MAVLink override or CAN frame): note when, for the latency figures."""
         if self._send_log is not None:
-            self._send_log.write(f"cmd,{self._n_cmds},,,{int(self.heard_peer)},{time.monotonic()!r}\n")
+            self._send_log.write(f"cmd,{self._n_cmds},,,{int(self.heard_peer)},{time.monotonic()!r},\n")
         self._n_cmds += 1
-
-    def _thruster_us(self) -> int:
-        return 1500 + 4 * self.pwm
-
-    def _ballast_servo_us(self) -> int:
-        if self.ballast_source == "servo" and self.servo_us is not None:
-            return self.servo_us
-        return ballast_to_servo_us(self.ballast, *self.servo_levels)
-
-    def _send_servo_output(self, t: float) -> None:
-        vals = [0] * 16
-        if self.ballast_servo <= 16:
-            vals[self.ballast_servo - 1] = max(0, min(65535, self._ballast_servo_us()))
-        us = self._thruster_us()
-        for ch in self.channels:
-            if ch <= 16:
-                vals[ch - 1] = us
-        self.conn.mav.servo_output_raw_send(int(round(t * 1e6)) & 0xFFFFFFFF, 0, *vals)
-        self.counts["servo_outputs_sent"] += 1
-        if self.can is not None and not self._fault_active("heartbeat-loss", t):
-            self.can.send_status()
-
-    def _heartbeat(self, t: float) -> None:
-        if self._fault_active("heartbeat-loss", t):
-            self.counts["heartbeats_suppressed"] += 1
-            return
-        base = (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
-                | mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
-        self.conn.mav.heartbeat_send(mavlink.MAV_TYPE_SUBMARINE, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
-                                     base, ARDUSUB_MODE_MANUAL, mavlink.MAV_STATE_ACTIVE)
-        self.counts["heartbeats_sent"] += 1
 
     # -- receiving ------------------------------------------------------------------------
 
@@ -791,120 +844,55 @@ class SimVehicle:
             self.heard_peer = True
             if self.lockstep and self._ticks == 0:
                 self._first_contact()
-        if mtype == "RC_CHANNELS_OVERRIDE":
-            if self._on_override(msg, now) and self.lockstep:
-                self._tick()
-        elif mtype == "COMMAND_LONG":
-            self._on_command(msg)
-        else:
+        if mtype not in HANDLED_TYPES:
             self.by_type[mtype] += 1
+            return
+        ap_ = self.ap
+        tick = (mtype == "RC_CHANNELS_OVERRIDE" and msg.get_srcSystem() == ap_.gcs_sysid
+                and msg.target_system == self.sysid)
+        if tick:
+            self.log_command()
+        self._send_out(ap_.handle(msg, now), now)
+        self._apply_outputs()
+        if ap_.interval_changes:
+            self._reschedule(now)
+        if tick and self.lockstep:
+            self._tick()
+
+    def _apply_outputs(self) -> None:
+        """The relays and servo outputs the autopilot set drive the ballast (the most recent wins)."""
+        ap_ = self.ap
+        for kind, n in ap_.output_changes:
+            if kind == "relay" and n in (self.valve_relay, self.pump_relay):
+                name = "valve" if n == self.valve_relay else "pump"
+                self._set_ballast("relay", relays_to_ballast(ap_.relay_on[self.valve_relay],
+                                                             ap_.relay_on[self.pump_relay]),
+                                  f"relay {n} ({name}) {'on' if ap_.relay_on[n] else 'off'}")
+            elif kind == "servo" and n == self.ballast_servo:
+                us = ap_.servo_out[n]
+                self._set_ballast("servo", servo_us_to_ballast(us, *self.servo_levels), f"servo {n} {us} us")
+        ap_.output_changes.clear()
+
+    def _reschedule(self, now: float) -> None:
+        """Stream intervals changed: each changed message next goes out one new interval from now."""
+        for name in self.ap.interval_changes:
+            iv = self.ap.intervals.get(name, 0.0)
+            if iv > 0 and not self.lockstep:
+                self._next_stream[name] = now + iv
+            else:
+                self._next_stream.pop(name, None)
+        self.ap.interval_changes.clear()
 
     def _refused_unsigned(self, name: str) -> None:
         self.ignored["unsigned_" + name.lower()] += 1
         self._once("unsigned:" + name, logging.WARNING, "ignoring unsigned or wrongly signed %s (counted; not "
                    "logged again)", name)
 
-    def _ignore(self, reason: str, msg) -> None:
-        self.ignored[reason] += 1
-        self._once("ignored:" + reason, logging.WARNING, "ignoring %s from %d/%d: %s (counted; not logged again)",
-                   msg.get_type(), msg.get_srcSystem(), msg.get_srcComponent(), reason.replace("_", " "))
-
-    def _on_override(self, msg, now: float) -> bool:
-        """Apply an RC override; True if it counts (from the GCS, addressed to us)."""
-        if msg.get_srcSystem() != self.gcs_sysid:
-            self._ignore("rc_override_wrong_sysid", msg)
-            return False
-        if msg.target_system != self.sysid:
-            self._ignore("rc_override_wrong_target", msg)
-            return False
-        self.counts["overrides_received"] += 1
-        self.log_command()
-        if self.counts["overrides_received"] == 1:
-            log.info("first RC override from %d/%d", msg.get_srcSystem(), msg.get_srcComponent())
-        ch = self.channels[0]
-        v = getattr(msg, f"chan{ch}_raw")
-        if ch <= 8:
-            ignore, release = v == RC_IGNORE, v == 0
-        else:
-            ignore, release = v in (0, RC_IGNORE), v == RC_RELEASE_HIGH
-        if ignore:
-            self.counts["override_values_ignored"] += 1
-            return True
-        if release:
-            if self.override_active or self.pwm:
-                log.info("RC override released on channel %d: thruster neutral", ch)
-            self.override_active = False
-            self._set_pwm(0)
-            return True
-        us = max(PWM_MIN_US, min(PWM_MAX_US, v))
-        pct = max(-100, min(100, int(round(us_to_pwm_pct(us)))))
-        if not self.override_active and self.counts["override_timeouts"]:
-            log.info("RC override resumed")
-        self.override_active = True
-        self.override_t = now
-        self._set_pwm(pct)
-        return True
-
-    def _set_pwm(self, pct: int) -> None:
-        if pct != self.pwm:
-            log.debug("thruster %+d %% -> %+d %%", self.pwm, pct)
-        self.pwm = pct
-
-    def _override_timed_out(self, t: float) -> None:
-        self.override_active = False
-        self.counts["override_timeouts"] += 1
-        log.info("no RC override for %.1f s (t = %.2f s): thruster neutral", self.override_timeout, t)
-        self._set_pwm(0)
-
-    def _on_command(self, msg) -> None:
-        if msg.target_system != self.sysid or msg.target_component not in (self.compid, 0):
-            self._ignore("command_wrong_target", msg)
-            return
-        cmd = msg.command
-        if cmd == mavlink.MAV_CMD_DO_SET_RELAY:
-            result = self._do_set_relay(msg.param1, msg.param2)
-        elif cmd == mavlink.MAV_CMD_DO_SET_SERVO:
-            result = self._do_set_servo(msg.param1, msg.param2)
-        else:
-            result = mavlink.MAV_RESULT_UNSUPPORTED
-            log.debug("command %d unsupported", cmd)
-        key = {mavlink.MAV_RESULT_ACCEPTED: "commands_accepted", mavlink.MAV_RESULT_DENIED: "commands_denied",
-               mavlink.MAV_RESULT_UNSUPPORTED: "commands_unsupported"}[result]
-        self.counts[key] += 1
-        self.counts["commands_acked"] += 1
-        self.conn.mav.command_ack_send(cmd, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
-
     def _set_ballast(self, source: str, cmd: int, what: str) -> None:
         if cmd != self.ballast or source != self.ballast_source:
             log.info("%s: ballast %+d -> %+d (%s)", what, self.ballast, cmd, source)
         self.ballast_source = source
         self.ballast = cmd
-
-    def _do_set_relay(self, p1: float, p2: float) -> int:
-        inst, setting = _as_int(p1), _as_int(p2)
-        if inst not in (self.valve_relay, self.pump_relay) or setting not in (0, 1):
-            log.info("DO_SET_RELAY %g %g denied (relays: valve %d, pump %d; setting 0 or 1)",
-                     p1, p2, self.valve_relay, self.pump_relay)
-            return mavlink.MAV_RESULT_DENIED
-        on = bool(setting)
-        if inst == self.valve_relay:
-            self.valve_on = on
-        if inst == self.pump_relay:
-            self.pump_on = on
-        name = "valve" if inst == self.valve_relay else "pump"
-        self._set_ballast("relay", relays_to_ballast(self.valve_on, self.pump_on),
-                          f"relay {inst} ({name}) {'on' if on else 'off'}")
-        return mavlink.MAV_RESULT_ACCEPTED
-
-    def _do_set_servo(self, p1: float, p2: float) -> int:
-        num = _as_int(p1)
-        if num != self.ballast_servo or not math.isfinite(p2) or not 0 <= p2 <= 65535:
-            log.info("DO_SET_SERVO %g %g denied (ballast servo %d)", p1, p2, self.ballast_servo)
-            return mavlink.MAV_RESULT_DENIED
-        us = int(round(p2))
-        self.servo_us = us
-        self._set_ballast("servo", servo_us_to_ballast(us, *self.servo_levels), f"servo {num} {us} us")
-        return mavlink.MAV_RESULT_ACCEPTED
 
     # -- misc ----------------------------------------------------------------------------------
 
@@ -966,9 +954,12 @@ class VehicleCan:
     sample goes out with a FAULT status) and the vehicle status (at the sensor
     rate; suppressed with the heartbeat-loss fault).  Honours ballast and
     thruster command frames that pass every check (ID, DLC, ranges, alive
-    counter); the thruster command is an override like MAVLink's, neutralised
-    after [sitl] override_timeout_s without one.  The plant's 1-DoF thrust is
-    the mean of the jets (or one jet's).  Optionally hosts the socketcand hub.
+    counter).  The thruster commands are a thruster controller of their own,
+    not the autopilot: they are not gated by arming or the flight mode, and
+    while fresh they drive the plant instead of the autopilot's output; they
+    are neutralised after [sitl] override_timeout_s without one.  The plant's
+    1-DoF thrust is the mean of the jets (or one jet's).  Optionally hosts the
+    socketcand hub.
     """
 
     def __init__(self, veh: "SimVehicle", opt: CanOptions):
@@ -1000,7 +991,10 @@ class VehicleCan:
         if opt.thrust != "mean" and opt.thrust not in names:
             raise ConfigError(f"--can-thrust {opt.thrust!r}: expected mean or one of {', '.join(names)}")
         self.jets_applied = [0] * len(jets)
-        self.jets_by_can = False
+        self.thr_active = False          # a thruster command within the timeout drives the plant
+        self.thr_t = 0.0                 # simulated time of the last one
+        self.pwm = 0                     # the plant's thrust from it, percent, positive down
+        self.timeouts = 0
         self.bus_kw = bus_config(c)
         self.hub = None
         self.link = None
@@ -1096,13 +1090,12 @@ class VehicleCan:
         if "ballast" in spec.signals:
             vals[spec.signals["ballast"].name] = veh.ballast
         jets = spec.signals.get("jets", [])
-        applied = self.jets_applied if self.jets_by_can and veh.override_active else [veh.pwm] * len(jets)
-        if not veh.override_active:
-            applied = [0] * len(jets)
+        # the jets as CAN commanded them, else what the autopilot drives (0 disarmed)
+        applied = self.jets_applied if self.thr_active else [veh.pwm] * len(jets)
         for sig, v in zip(jets, applied):
             vals[sig.name] = clamp_to_signal(sig, round(v))
         if "timed_out" in spec.signals:
-            vals[spec.signals["timed_out"].name] = int(not veh.override_active and veh.counts["override_timeouts"] > 0)
+            vals[spec.signals["timed_out"].name] = int(not self.thr_active and self.timeouts > 0)
         self._send("status", vals)
 
     # -- receiving -------------------------------------------------------------------------
@@ -1143,7 +1136,6 @@ class VehicleCan:
         veh = self.veh
         jets = [sign * values[s.name] for s, sign in zip(spec.signals["jets"], self.map.thruster_signs)]
         self.jets_applied = jets
-        self.jets_by_can = True
         if self.opt.thrust == "mean":
             pwm = sum(jets) / len(jets)
         else:
@@ -1153,11 +1145,18 @@ class VehicleCan:
         veh.log_command()
         if self.counts["thruster_received"] == 1:
             log.info("first CAN thruster command (%s)", spec.describe())
-        if not veh.override_active and veh.counts["override_timeouts"]:
+        if not self.thr_active and self.timeouts:
             log.info("thruster commands resumed")
-        veh.override_active = True
-        veh.override_t = now
-        veh._set_pwm(max(-100, min(100, pwm)))
+        self.thr_active = True
+        self.thr_t = now
+        self.pwm = max(-100, min(100, pwm))
+
+    def timed_out(self, t: float, timeout_s: float) -> None:
+        """No thruster command for timeout_s: neutral, and the autopilot drives the plant again."""
+        self.thr_active = False
+        self.timeouts += 1
+        self.veh.counts["override_timeouts"] += 1
+        log.info("no CAN thruster command for %.1f s (t = %.2f s): thruster neutral", timeout_s, t)
 
     def summary(self) -> dict:
         out = dict(self.counts)
@@ -1173,11 +1172,12 @@ class VehicleCan:
 
 def cmd_vehicle(args) -> int:
     """depth-sim vehicle: 0 on a clean stop, 2 on a bad config/option/output, 3 on a bad endpoint."""
-    from .vehicle_config import load_vehicle
+    from .vehicle_config import load_vehicle, with_sitl_overrides
 
     logging.basicConfig(level=logging.DEBUG if getattr(args, "verbose", False) else logging.INFO,
                         stream=sys.stderr, format="%(asctime)s depth-sim vehicle %(levelname)s: %(message)s")
     vp, _cp, sitl = load_vehicle(args.config, with_sitl=True)
+    sitl = with_sitl_overrides(sitl, getattr(args, "sitl", None))
     initial_depth = None
     if args.scenario:
         from .scenarios import SCENARIOS

@@ -4,7 +4,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from bridge.config import ACTUATORS, CONFIG_DIR, CONTROLLER, ConfigError, Key, Section, check_design, load
+import tomllib
+
+from bridge.config import ACTUATORS, CONFIG_DIR, CONTROLLER, ConfigError, Key, Section, check_design, load, validate
 from .plant import TANK_MODELS, VehicleParams
 
 VEHICLE = Section("vehicle", (
@@ -30,12 +32,19 @@ DRAG = Section("drag", (
     Key("hull_length_m", float, 2.0, 0.1, 100.0),
 ))
 
+SUB_MODES_MODELLED = ("MANUAL", "STABILIZE", "ACRO", "ALT_HOLD", "SURFACE")
+
+# [sitl]: the simulated autopilot.  Every behaviour has a key, defaulting to ArduSub's
+# (sim/autopilot.py says where each comes from); the old, kinder autopilot is
+# armed_at_boot = true, stream_defaults = "sensor", override_timeout_neutral = true,
+# fs_pilot_input = 0, fs_gcs_enable = 0, thrust_above_1500 = "down".
 SITL = Section("sitl", (
     Key("endpoint", str, "udpin:127.0.0.1:14551", doc="MAVLink endpoint of the simulated autopilot"),
-    Key("system_id", int, 1, 1, 255),
+    Key("system_id", int, 1, 1, 255, doc="SYSID_THISMAV"),
     Key("component_id", int, 1, 0, 255),
-    Key("gcs_system_id", int, 255, 1, 255, doc="overrides honoured only from this sysid (ArduSub SYSID_MYGCS)"),
-    Key("sensor_rate_hz", float, 20.0, 0.1, 1000.0, doc="SCALED_PRESSURE2 and GLOBAL_POSITION_INT rate"),
+    Key("gcs_system_id", int, 255, 1, 255,
+        doc="SYSID_MYGCS: overrides and MANUAL_CONTROL honoured, and the GCS failsafe fed, only from it"),
+    Key("sensor_rate_hz", float, 20.0, 0.1, 1000.0, doc="the depth sensor's sample rate"),
     Key("physics_rate_hz", float, 100.0, 1.0, 10000.0),
     Key("noise_m", float, 0.0, 0.0, 10.0, doc="depth sensor noise, standard deviation"),
     Key("resolution_m", float, 0.0, 0.0, 1.0, doc="depth sensor quantisation step (0: none)"),
@@ -46,14 +55,45 @@ SITL = Section("sitl", (
     Key("depth_duplicate", float, 0.0, 0.0, 1.0,
         doc="link: probability that a depth message arrives twice (the copy with its own jitter)"),
     Key("surface_pressure_hpa", float, 1013.25, 800.0, 1200.0),
-    Key("thruster_channels", list, [3], 1, 18, item_type=int, doc="RC channels driving the vertical jets"),
-    Key("override_timeout_s", float, 3.0, 0.1, 60.0, doc="RC_OVERRIDE_TIME: neutral after this without an override"),
+    Key("thruster_channels", list, [3], 1, 18, item_type=int,
+        doc="RC channels driving the vertical jets: the first is the heave input (RCMAP_THROTTLE), every one "
+            "an output carrying the thrust (SERVOn_FUNCTION a motor)"),
+    Key("thrust_above_1500", str, "up", choices=("up", "down"),
+        doc="what a thruster output above 1500 us does to the vehicle (ArduSub's frame: up)"),
+    Key("override_timeout_s", float, 3.0, 0.1, 60.0,
+        doc="RC_OVERRIDE_TIME; also the CAN thruster command timeout (neutral after it)"),
+    Key("override_timeout_neutral", bool, False,
+        doc="true: the old model, neutral after RC_OVERRIDE_TIME without an override; false (ArduSub with no "
+            "RC receiver): the last value is held"),
+    Key("armed_at_boot", bool, False, doc="ArduSub boots disarmed"),
+    Key("mode_at_boot", str, "MANUAL", choices=SUB_MODES_MODELLED, doc="ArduSub boots in MANUAL"),
+    Key("prearm_failure", str, "", doc="non-empty: arming refused (FAILED) with STATUSTEXT 'PreArm: <text>'"),
+    Key("fs_pilot_input", int, 2, 0, 2, doc="FS_PILOT_INPUT: 0 off, 1 warn + neutral, 2 disarm"),
+    Key("fs_pilot_timeout_s", float, 3.0, 0.1, 3.0, doc="FS_PILOT_TIMEOUT"),
+    Key("fs_gcs_enable", int, 2, 0, 4, doc="FS_GCS_ENABLE: 0 off, 1 warn, 2 disarm, 3 depth hold, 4 surface"),
+    Key("fs_gcs_timeout_s", float, 2.5, 0.1, 120.0, doc="FS_GCS_TIMEOUT (FS_GCS_TIMEOUT_MS 2500 in 4.x)"),
+    Key("stream_defaults", str, "ardusub", choices=("ardusub", "sensor"),
+        doc="ardusub: Sub's stream rates (SCALED_PRESSURE2 2 Hz, GLOBAL_POSITION_INT 3 Hz, ...) as requested; "
+            "sensor: the old model, every depth message and SERVO_OUTPUT_RAW at sensor_rate_hz whatever is asked"),
     Key("valve_relay", int, 0, 0, 15, doc="DO_SET_RELAY instance of the inlet valve (inject)"),
     Key("pump_relay", int, 1, 0, 15, doc="DO_SET_RELAY instance of the pump (eject)"),
-    Key("ballast_servo", int, 9, 1, 32, doc="DO_SET_SERVO output of the ballast, if driven as a servo"),
+    Key("relays_configured", bool, True,
+        doc="RELAYn_PIN and RELAYn_FUNCTION = 1 set for the valve and pump relays (else DO_SET_RELAY FAILED)"),
+    Key("ballast_servo", int, 9, 1, 16, doc="DO_SET_SERVO output of the ballast, if driven as a servo"),
+    Key("ballast_servo_function", int, 0, -1, 200,
+        doc="SERVOn_FUNCTION of the ballast output: 0 Disabled lets DO_SET_SERVO drive it"),
     Key("servo_eject_us", int, 1100, 800, 2200),
     Key("servo_stop_us", int, 1500, 800, 2200),
     Key("servo_inject_us", int, 1900, 800, 2200),
+    Key("baro_spec_grav", float, None, 0.9, 1.1, nullable=True,
+        doc="BARO_SPEC_GRAV; auto: the [vehicle] water's rho g / 9800, as an integrator calibrates it"),
+    Key("sp2_dry_baro", bool, False,
+        doc="fault: two internal baros; SCALED_PRESSURE2 is a dry one reading about the surface pressure and "
+            "the depth sensor is baro instance 2 (BARO_PRIMARY 2), in no SCALED_PRESSURE message"),
+    Key("no_depth_sensor", bool, False,
+        doc="fault: no depth sensor detected: GLOBAL_POSITION_INT.relative_alt 0, ALT_HOLD and SURFACE refused"),
+    Key("home_reset_at_arming", bool, False,
+        doc="fault: home re-zeroed at every arming: relative_alt from the depth at arming"),
     Key("initial_depth_m", float, 0.0, 0.0, 1000.0),
     Key("initial_tank_kg", float, 0.0, 0.0, 100.0),
     Key("seed", int, 1, 0, 2**31),
@@ -88,3 +128,22 @@ def load_vehicle(path: str | Path | None = None, with_sitl: bool = False):
         raise ConfigError(f"{path}: {e}") from None
     cp = check_design(cfg, str(path))
     return (vp, cp, cfg["sitl"]) if with_sitl else (vp, cp)
+
+
+def with_sitl_overrides(sitl: dict[str, Any], items: list[str] | None) -> dict[str, Any]:
+    """The [sitl] section with ``KEY=VALUE`` overrides (VALUE a TOML value; a bare word is a
+    string), checked by the same schema; ConfigError naming the bad one."""
+    if not items:
+        return sitl
+    given = dict(sitl)
+    for item in items:
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ConfigError(f"--sitl {item!r}: expected KEY=VALUE")
+        try:
+            value = tomllib.loads(f"v = {text.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = text.strip()
+        given[key] = value
+    return validate({"sitl": given}, (SITL,), "--sitl")["sitl"]

@@ -53,7 +53,9 @@ CASES = {
 
 def read_send_log(path: Path) -> dict[str, np.ndarray]:
     with open(path, newline="") as f:
-        rows = [r for r in csv.DictReader(f) if r["kind"] == "depth" and r["peer"] == "1"]
+        # the daemon's depth source only (the autopilot also streams GLOBAL_POSITION_INT)
+        rows = [r for r in csv.DictReader(f) if r["kind"] == "depth" and r["peer"] == "1"
+                and r["message"] == "SCALED_PRESSURE2"]
     return {"stamp_ms": np.array([int(r["stamp_ms"]) for r in rows]),
             "depth_m": np.array([float(r["depth_m"]) for r in rows]),
             "mono_s": np.array([float(r["mono_s"]) for r in rows])}
