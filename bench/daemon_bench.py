@@ -140,7 +140,7 @@ def run_loop(rate_hz: float, duration_s: float, tmp: Path, sensor_hz: float = 20
     st = json.loads(stats_f.read_text())
     old = None
     if trace:
-        tr = sitl.from_first_sample(sitl.read_trace(trace_f))
+        tr = sitl.from_first_control(sitl.read_trace(trace_f))
         old = int((tr["sample_age_s"] > 1.0 / sensor_hz + 0.002).sum())
     return {"rate_hz": rate_hz, "duration_s": duration_s, "ticks": st["ticks"], "overruns": st["overruns"],
             "skipped_ticks": st["skipped_ticks"], "stale_ticks": st["stale_ticks"],

@@ -41,7 +41,7 @@ PRESSURE_UNITS_TO_HPA = {"Pa": 0.01, "hPa": 1.0, "mbar": 1.0, "kPa": 10.0, "bar"
 
 # Codes of the heartbeat frame (see the DBC's VAL_ tables).
 STATE_CODES = {"boot": 0, "active": 1, "failsafe": 2, "stopped": 3}
-FAILSAFE_CODES = {None: 0, "warn": 1, "neutral": 2, "surface": 3}
+from .failsafe import FAILSAFE_CODES  # noqa: E402,F401  (the heartbeat frame's Failsafe signal)
 
 
 class CanBusError(EndpointError):

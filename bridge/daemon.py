@@ -22,14 +22,12 @@ import time
 from array import array
 from dataclasses import replace
 
-import numpy as np
-
 from controller import make_controller
 from .clock import Clock
 from .config import ConfigError, controller_params
 from .daemon_config import DaemonConfig
 from .depth import DepthValidator
-from .failsafe import Failsafes
+from .failsafe import FAILSAFE_CODES, HOLD, Failsafes
 from .mavlink_link import mavlink
 from .mavlink_node import MavlinkNode
 from .params import BY_NAME, PARAMS, from_wire, to_wire
@@ -53,7 +51,10 @@ log = logging.getLogger("depth-bridge")
 TRACE_COLUMNS = ("t_s", "setpoint_m", "depth_m", "heave_m_s", "tank_kg", "u_c_n", "u1_kg_s", "u2_n",
                  "ballast_cmd", "pwm_cmd", "saturated", "failsafe", "sample_age_s", "lateness_s",
                  "samples_accepted", "sample_rx_mono_s", "start_mono_s", "tx_mono_s")
-FAILSAFE_CODES = {None: 0, "warn": 1, "neutral": 2, "surface": 3}
+SOURCE_CHECK_WAIT_S = 2.0  # control waits at most this long after the first sample for the depth-source check
+RATE_CHECK_S = 1.0         # how often the stale timeout is re-derived from the measured depth rate
+LOCKSTEP_READY_S = 10.0    # lockstep waits at most this long (wall) for the vehicle to be ready before tick 0
+EXIT_REFUSED = 2           # the configured depth source was refused at start (as a bad config)
 GIL_SWITCH_S = 0.0005
 DEFER_MAX_S = 0.1          # input read at each tick is still read this often between slow ticks
 
@@ -84,6 +85,7 @@ class Window:
         n = min(self.count, self.n)
         if not n:
             return [0.0 for _ in fractions]
+        import numpy as np        # only here (the stats at exit, a benchmark): the daemon runs without it
         a = np.frombuffer(self._a, dtype=np.float64, count=n)
         idx = [min(n - 1, int(n * f)) for f in fractions]
         part = np.partition(a, idx)
@@ -125,6 +127,10 @@ class Daemon:
             self.node.on_param_list = self.param_list
             self.node.on_param_set = self.param_set
             self.node.on_setpoint = self.external_setpoint
+            self.node.on_vehicle_change = self._on_vehicle_change
+            self.node.on_autopilot_text = self._on_autopilot_text
+            self.node.on_start_failed = lambda reason: self.event("start_refused", reason, "critical")
+            self.node.on_pilot_override = self._on_pilot_override
             self.transports.append(self.node)
         self.transports += build_extra_transports(cfg, self)
         log_dir = log_dir if log_dir is not None else cfg["log"]["dir"]
@@ -160,6 +166,19 @@ class Daemon:
         self.last_cmd = (0, 0)
         self.last_setpoint_m = float("nan")
         self.mission_t0: float | None = None      # the setpoint profile's t = 0: the first valid sample
+        # Holding is not resetting: while not in control the controller is frozen, and
+        # it resumes from where it was unless the hold was long or the vehicle surfaced.
+        self.held_since_s: float | None = None
+        self._held_surface = False
+        self.controller_resets = 0
+        self.resumes = 0
+        self.controlled = False                   # thrust or ballast commanded by the controller at least once
+        self.exit_code = 0
+        self._source_ready = self.node is None or self.node.source_check is None
+        self._first_sample_t: float | None = None
+        self._next_rate_check_s = 0.0
+        self.depth_timeout_s = cfg.failsafe.depth_timeout_s
+        self.depth_rate_hz: float | None = None
         self._tick_listeners = [t for t in self.transports if type(t).on_tick is not Transport.on_tick]
         self._servicers = [t for t in self.transports if type(t).service is not Transport.service]
         self._trace = open(trace_path, "w") if trace_path else None
@@ -186,7 +205,7 @@ class Daemon:
         except (ValueError, ConfigError) as e:
             self.cfg[p.section][p.key] = old
             log.warning("param %s = %g refused: %s", name, x, e)
-            return False, f"{name} refused: {e}"[:50]
+            return False, f"{name} refused: {e}"
         log.info("param %s: %r -> %r", name, old, value)
         self.event("param", f"param {name}: {old!r} -> {value!r}")
         return True, ""
@@ -200,6 +219,8 @@ class Daemon:
                                                heartbeat_timeout_s=f["heartbeat_timeout_s"],
                                                depth_timeout_s=d["timeout_s"]))
             self.validator.reseed_after_s = d["timeout_s"]
+            self.depth_timeout_s = d["timeout_s"]
+            self._next_rate_check_s = 0.0           # re-derived from the measured rate at the next tick
         elif section == "setpoint":
             sp = self.cfg["setpoint"]
             if sp["min_m"] > sp["max_m"]:
@@ -233,6 +254,89 @@ class Daemon:
                 t.on_event(kind, text, severity)
             except Exception as e:        # a sink's failure is logged, never raised into the loop
                 log.error("%s: event not delivered: %r", t.name, e)
+
+    # -- the autopilot's own state ------------------------------------------------------
+    def _on_vehicle_change(self, text: str) -> None:
+        log.info("autopilot: %s", text)
+        self.event("vehicle", f"autopilot {text}", "notice")
+
+    def _on_autopilot_text(self, severity: int, text: str) -> None:
+        sev = "critical" if severity <= mavlink.MAV_SEVERITY_CRITICAL else \
+            "warning" if severity <= mavlink.MAV_SEVERITY_WARNING else "info"
+        self.event("autopilot_text", text, sev)
+
+    def _on_pilot_override(self, active: bool, detail: str) -> None:
+        tr = self.failsafes.set_external("pilot_override", active, detail)
+        if tr is not None:
+            self._report_failsafe(tr)
+
+    def _vehicle_holds(self) -> None:
+        """The autopilot's arming and mode as hold causes: thrust only armed, in a direct-heave mode.
+        Commands on CAN do not pass through the autopilot, so there they do not hold."""
+        node = self.node
+        if node is None or not node.commands_on_mavlink:
+            return
+        reason = node.autopilot.hold_reason()
+        fs = self.failsafes
+        for cause in ("vehicle_disarmed", "vehicle_mode"):
+            want = reason == cause
+            if fs.active[cause] != want:
+                detail = f"autopilot {node.autopilot.describe()}"
+                tr = fs.set_external(cause, want, detail)
+                if tr is not None:
+                    self._report_failsafe(tr)
+
+    def _check_source(self, t_s: float) -> None:
+        """The depth-source check's verdict: refused at start (exit 2), a failsafe once flying."""
+        node = self.node
+        chk = node.source_check if node is not None else None
+        if chk is None:
+            return
+        if chk.verdict is not None and not self.failsafes.active["depth_source_suspect"]:
+            if not self.controlled:
+                log.error("depth source refused: %s", chk.verdict)
+                self.event("depth_source_refused", f"depth source refused: {chk.verdict}", "critical")
+                self.exit_code = EXIT_REFUSED
+                self.stop_reason = "depth source refused"
+                self.running = False
+            tr = self.failsafes.set_external("depth_source_suspect", True, chk.verdict)
+            if tr is not None:
+                self._report_failsafe(tr)
+        if not self._source_ready:
+            # Control waits for the check's first answers: BARO_PRIMARY (answered or given
+            # up), and a few pairs of the two depth messages, or SOURCE_CHECK_WAIT_S.
+            waited = self._first_sample_t is not None and t_s - self._first_sample_t >= SOURCE_CHECK_WAIT_S
+            if waited or (node.params_settled and chk.settled):
+                self._source_ready = True
+
+    def ready_to_fly(self) -> bool:
+        """Lockstep's first tick waits for this: the autopilot heard, the start sequence over,
+        the vehicle armed in a direct-heave mode (with commands through it), the source checked."""
+        node = self.node
+        if node is None:
+            return True
+        ap = node.autopilot
+        if not ap.seen or not node.params_settled:
+            return False
+        if node.commands_on_mavlink and not (ap.heave_ok or node.start_seq.failed):
+            return False
+        chk = node.source_check
+        return chk is None or chk.settled
+
+    def _follow_depth_rate(self, now_s: float) -> None:
+        """The stale timeout follows the depth message's measured rate, the config's as its floor."""
+        if self.node is None or now_s < self._next_rate_check_s:
+            return
+        self._next_rate_check_s = now_s + RATE_CHECK_S
+        rate = self.node.depth_rate_hz(now_s)
+        self.depth_rate_hz = rate
+        floor = self.cfg["depth"]["timeout_s"]
+        want = floor if not rate else max(floor, self.cfg["depth"]["timeout_periods"] / rate)
+        if abs(want - self.depth_timeout_s) > 0.15 * self.depth_timeout_s:
+            log.info("depth message at %.1f Hz: stale timeout %.2f s (config floor %g s)", rate or 0.0, want, floor)
+            self.depth_timeout_s = want
+            self.failsafes.reconfigure(replace(self.failsafes.cfg, depth_timeout_s=want))
+            self.validator.reseed_after_s = want
 
     def poll(self, max_wait_s: float) -> None:
         """Wait for input on any transport until max_wait_s (wall) has passed, and handle it.
@@ -300,7 +404,7 @@ class Daemon:
                 self._run_clocked()
         finally:
             self._safe_stop()
-        return 0
+        return self.exit_code
 
     def _run_clocked(self) -> None:
         clock, T = self.clock, self.period_s
@@ -336,9 +440,27 @@ class Daemon:
         k = 0
         next_hb_wall = time.monotonic()
         wall_timeout = self.cfg["depth"]["timeout_s"] / self.clock.speedup
+        # Before the first tick: the vehicle ready to fly (armed, streams, source checked), so the
+        # trace starts where an offline run starts.  The vehicle repeats its first sample meanwhile.
+        ready_by = time.monotonic() + LOCKSTEP_READY_S
+        while self.running and not self.ready_to_fly() and time.monotonic() < ready_by:
+            if time.monotonic() >= next_hb_wall:
+                self._heartbeat(self._mav_state())
+                next_hb_wall += 1.0
+            for t in self._servicers:
+                t.service(self.clock.now())
+            self.poll(0.02)
+        if not self.ready_to_fly():
+            log.warning("lockstep: the vehicle was not ready to fly within %g s; starting anyway", LOCKSTEP_READY_S)
+        self._source_ready = True
+        first = self.validator.latest is not None
         while self.running:
             t_wait_end = time.monotonic() + wall_timeout
-            self.validator.fresh = False
+            if first:
+                first = False             # the sample heard while getting ready is the first tick's
+                self.validator.fresh = True
+            else:
+                self.validator.fresh = False
             while self.running and not self.validator.fresh:
                 if time.monotonic() >= next_hb_wall:
                     self._heartbeat(self._mav_state())
@@ -398,32 +520,51 @@ class Daemon:
             if h is not None and (hb_t is None or h < hb_t):
                 hb_t = h
         hb_age = hb_now - hb_t if hb_t is not None else (0.0 if hb_now < grace else hb_now)
-        usable = sample is not None and age is not None and age <= self.cfg.failsafe.depth_timeout_s
+        self._follow_depth_rate(now_s)
+        usable = sample is not None and age is not None and age <= self.depth_timeout_s
+        if usable and self._first_sample_t is None:
+            self._first_sample_t = t_s
         depth = sample.depth_m if usable else None
         frozen_s = now_s - self.validator.changed_t if usable else None
         for tr in self.failsafes.update(t_s, age_fs, depth, hb_age, frozen_s):
             self._report_failsafe(tr)
+        self._vehicle_holds()
+        self._check_source(t_s)
         action = self.failsafes.action()
-        if self.mission_t0 is None and usable:
+        if not usable:
+            self.stale_ticks += 1
+        # Trim with the ballast while disarmed, if the config says so: the controller runs and
+        # only its thrust is dropped.  Every other hold freezes it.
+        trim = (action == HOLD and self.cfg["ballast"]["trim_when_disarmed"] and usable
+                and self.failsafes.active["vehicle_disarmed"] and not self.failsafes.active["pilot_override"])
+        control = trim or (usable and self._source_ready and action not in ("neutral", "surface", HOLD))
+        if self.mission_t0 is None and control:
+            # The mission (a profile's t = 0) starts when the daemon first has the vehicle:
+            # a valid sample, the source checked, the vehicle armed in a direct-heave mode.
             self.mission_t0 = t_s
-            log.info("first valid depth sample: %.2f m; the setpoint profile starts now", sample.depth_m)
+            log.info("in control at %.2f m: the setpoint profile starts now", sample.depth_m)
         t_mission = 0.0 if self.mission_t0 is None else t_s - self.mission_t0
         zd = self.setpoint(t_mission)
         self.last_setpoint_m = zd
-        if not usable:
-            self.stale_ticks += 1
-        if action in ("neutral", "surface") or not usable:
+        if not control:
             if action == "surface":
                 ballast, pwm = -1, self.cfg["failsafe"]["surface_pwm_pct"]
+                self._held_surface = True
             else:
                 ballast, pwm = 0, 0
             out = None
-            self.ctrl.reset()                 # no integrator wound up while not in control
+            if self.held_since_s is None:
+                self.held_since_s = t_s            # the controller is frozen from here: not stepped
         else:
+            if self.held_since_s is not None:
+                self._resume(t_s)
             lead = self.ctrl.preview_s         # a controller that looks ahead along a planned setpoint
             ahead = self.setpoint.ahead(t_mission, lead) if lead else None
             out = self.ctrl.step(zd, sample.depth_m, ahead)
             ballast, pwm = out.ballast_cmd, out.pwm_cmd
+            if trim:
+                pwm = 0
+            self.controlled = True
         self.last_out = out
         self._send(ballast, pwm, t_s)
         self.actuators.check(t_s)
@@ -435,9 +576,30 @@ class Daemon:
             self._write_trace(t_s, zd, depth, out, ballast, pwm, action, age, lateness_s, rx, to_mono(now_s),
                               time.monotonic())
         if self._tick_listeners:
-            rec = TickRecord(t_s, zd, depth, out, ballast, pwm, action, age, lateness_s)
+            rec = TickRecord(t_s, zd, depth, out, ballast, pwm, action, age, lateness_s, self.depth_rate_hz,
+                             self.node.autopilot.describe() if self.node is not None else None)
             for t in self._tick_listeners:
                 t.on_tick(rec)
+
+    def _resume(self, t_s: float) -> None:
+        """Control returns after a hold: bumpless from the frozen state, or afresh if the situation
+        changed (a hold longer than [failsafe] reset_after_s, or a surfacing that moved the ballast)."""
+        held = t_s - self.held_since_s
+        self.held_since_s = None
+        if not self.controlled:
+            return                               # the first control: nothing was frozen
+        if held > self.cfg["failsafe"]["reset_after_s"] or self._held_surface:
+            why = "the ballast was driven to surface" if self._held_surface else \
+                f"held {held:.1f} s, over reset_after_s {self.cfg['failsafe']['reset_after_s']:g} s"
+            self.ctrl.reset()
+            self.controller_resets += 1
+            log.info("control resumes with the controller reset (%s)", why)
+            self.event("control_resumed", f"control resumed, controller reset ({why})", "notice")
+        else:
+            self.resumes += 1
+            log.info("control resumes from the frozen controller after %.1f s", held)
+            self.event("control_resumed", f"control resumed after {held:.1f} s, controller as it was", "notice")
+        self._held_surface = False
 
     def _send(self, ballast: int, pwm: int, t_s: float, force_ballast: bool = False) -> None:
         self.last_cmd = (ballast, pwm)
@@ -474,8 +636,10 @@ class Daemon:
             return mavlink.MAV_STATE_CRITICAL
         return mavlink.MAV_STATE_ACTIVE
 
-    def stats(self) -> dict:
-        med, p99 = self.lateness.order_stats((0.5, 0.99))
+    def stats(self, order_stats: bool = True) -> dict:
+        """The loop's statistics; ``order_stats`` False skips the whole window's median and p99
+        (the summary line shows the last 1000 ticks' median instead)."""
+        med, p99 = self.lateness.order_stats((0.5, 0.99)) if order_stats else (None, None)
         return {
             "ticks": self.ticks, "overruns": self.overruns, "skipped_ticks": self.skipped_ticks,
             "stale_ticks": self.stale_ticks,
@@ -485,21 +649,44 @@ class Daemon:
             "samples_accepted": self.validator.accepted,
             "samples_rejected": dict(self.validator.rejected),
             "failsafe_entries": dict(self.failsafes.entries),
+            "controller_resets": self.controller_resets, "bumpless_resumes": self.resumes,
+            "autopilot": self.autopilot_status(),
             "transports": {t.name: t.counters() for t in self.transports},
         }
 
+    def autopilot_status(self) -> dict | None:
+        """The autopilot as the daemon sees it (None without MAVLink): for status and telemetry."""
+        node = self.node
+        if node is None:
+            return None
+        ap = node.autopilot
+        return {"heard": ap.seen, "armed": ap.armed, "mode": ap.mode, "heave_direct": ap.heave_ok,
+                "depth_rate_hz": self.depth_rate_hz,
+                "depth_rate_requested_hz": node.depth_stream.rate_hz if node.depth_stream else None,
+                "depth_timeout_s": self.depth_timeout_s,
+                "stream_requests": node.depth_stream.requests if node.depth_stream else 0,
+                "surface_pressure_hpa": node.surface_pressure_hpa, "surface_pressure_from": node.surface_pressure_source,
+                "pilot_override": node.echo is not None and node.echo.active,
+                "start": "failed: " + node.start_seq.failed if node.start_seq.failed else
+                         ("done" if node.start_seq.done else "pending"),
+                "controller_resets": self.controller_resets, "bumpless_resumes": self.resumes}
+
     def summary(self) -> None:
-        s = self.stats()
+        s = self.stats(order_stats=False)
         lat = self.lateness.recent(1000)
         med = statistics.median(lat) * 1e3 if lat else 0.0
         sample = self.validator.latest
         rej = sum(s["samples_rejected"].values())
         b, p = self.last_cmd
+        veh = ""
+        if self.node is not None:
+            r = self.depth_rate_hz
+            veh = f" | vehicle {self.node.autopilot.describe()}, depth at {'?' if r is None else f'{r:.1f}'} Hz"
         log.info("t=%.0f s ticks %d overruns %d lateness med %.2f ms max %.2f ms | depth %s sp %.2f m | "
-                 "ballast %+d pwm %+d | samples ok %d rejected %d | failsafe %s",
+                 "ballast %+d pwm %+d | samples ok %d rejected %d | failsafe %s%s",
                  self.ticks * self.period_s, s["ticks"], s["overruns"], med, s["lateness_max_s"] * 1e3,
                  f"{sample.depth_m:.2f} m" if sample else "none", self.last_setpoint_m,
-                 b, p, s["samples_accepted"], rej, self.failsafes.action() or "none")
+                 b, p, s["samples_accepted"], rej, self.failsafes.action() or "none", veh)
 
     def _safe_stop(self) -> None:
         """Neutral thrusters and stopped ballast, sent more than once (UDP), on every exit path."""
@@ -507,7 +694,10 @@ class Daemon:
             for _ in range(3):
                 self.actuators.send_neutral()
                 time.sleep(0.01)
-        except Exception as e:          # still exit: the vehicle's own override timeout is the backstop
+            # Then hand the thrust channels back.  ArduSub keeps an expired override's last value
+            # (neutral, just sent); releasing makes the autopilot's own inputs count again.
+            self.actuators.release()
+        except Exception as e:          # still exit: see README, "Beside ArduSub", for what the autopilot does
             log.error("could not send the neutral commands: %r", e)
         try:
             self._heartbeat(mavlink.MAV_STATE_POWEROFF)

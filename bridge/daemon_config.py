@@ -21,6 +21,17 @@ MAVLINK = Section("mavlink", (
     Key("signing_key_file", str, "", doc="MAVLink 2 signing key (64 hex digits or a passphrase), mode 600 (\"\": off)"),
     Key("accept_unsigned_telemetry", bool, True,
         doc="with a key: still accept unsigned telemetry (heartbeats, depth); commands must always be signed"),
+    Key("arm", bool, False, doc="arm the vehicle at start (MAV_CMD_COMPONENT_ARM_DISARM), checking the ACK; "
+                                "ArduSub boots disarmed and gives no thrust until armed"),
+    Key("mode", str, "", choices=("", "MANUAL", "STABILIZE", "ACRO"),
+        doc="set this flight mode at start (MAV_CMD_DO_SET_MODE; \"\": leave the mode alone); the daemon "
+            "commands thrust only in a mode where channel 3 is direct heave"),
+    Key("rc_echo_rate_hz", float, 5.0, 0.0, 50.0,
+        doc="ask for RC_CHANNELS at this rate and compare the thrust channel with what was sent, to see "
+            "another writer (a topside joystick); 0: do not watch"),
+    Key("pilot_release_s", float, 5.0, 0.5, 600.0,
+        doc="after another writer was seen on the thrust channel, take it back once the channel has "
+            "rested at neutral this long"),
     Key("receive", str, "per_tick", choices=("per_tick", "on_arrival"),
         doc="per_tick: read the UDP sockets once at each tick, arrival times from the kernel "
             "(one wake-up per tick); on_arrival: wake for every datagram (serial and TCP links always do)"),
@@ -36,7 +47,19 @@ DEPTH = Section("depth", (
     Key("min_m", float, -1.0, -100.0, 0.0, doc="valid range: lower end"),
     Key("max_m", float, 1000.0, 0.1, 11000.0, doc="valid range: upper end"),
     Key("max_rate_m_s", float, 3.0, 0.01, 100.0, doc="plausible rate of change"),
-    Key("timeout_s", float, 1.0, 0.05, 60.0, doc="a sample older than this is not used"),
+    Key("timeout_s", float, 1.0, 0.05, 60.0,
+        doc="a sample older than this is not used; the floor of the timeout that follows the measured rate"),
+    Key("timeout_periods", float, 2.5, 1.0, 100.0,
+        doc="the stale timeout is at least this many periods of the depth message's measured rate"),
+    Key("rate_hz", float, 20.0, 0.0, 200.0,
+        doc="ask the autopilot for the depth message at this rate (MAV_CMD_SET_MESSAGE_INTERVAL), and again "
+            "when the measured rate falls; 0: do not ask"),
+    Key("surface_pressure_from_vehicle", bool, True,
+        doc="take the surface pressure from the autopilot's BAROn_GND_PRESS of the depth sensor where it "
+            "answers (surface_pressure_hpa otherwise)"),
+    Key("check_source", bool, True,
+        doc="check that the depth message is the depth sensor: BARO_PRIMARY, and pressure against "
+            "GLOBAL_POSITION_INT where both arrive; a dry source is refused"),
 ))
 
 SETPOINT = Section("setpoint", (
@@ -49,8 +72,8 @@ SETPOINT = Section("setpoint", (
 
 THRUSTERS = Section("thrusters", (
     Key("channels", list, [3], 1, 18, item_type=int, doc="RC_CHANNELS_OVERRIDE channels of the vertical jets"),
-    Key("above_neutral", str, "down", choices=("down", "up"),
-        doc="what a PWM above 1500 us does; ArduSub's throttle channel: up"),
+    Key("above_neutral", str, "up", choices=("down", "up"),
+        doc="what a PWM above 1500 us does; ArduSub's throttle channel (the default): up"),
 ))
 
 OUTPUTS = Section("outputs", (
@@ -94,7 +117,7 @@ CAN = Section("can", (
     Key("heartbeat_frame", str, "BRIDGE_HEARTBEAT", doc="the daemon's heartbeat and state (\"\": none)"),
     Key("heartbeat_period_s", float, 1.0, 0.0, 60.0, doc="mission seconds between heartbeats (0: every tick)"),
     Key("heartbeat_state_signal", str, "State", doc="0 boot, 1 active, 2 failsafe, 3 stopped (\"\": none)"),
-    Key("heartbeat_failsafe_signal", str, "Failsafe", doc="0 none, 1 warn, 2 neutral, 3 surface (\"\": none)"),
+    Key("heartbeat_failsafe_signal", str, "Failsafe", doc="0 none, 1 warn, 2 neutral, 3 surface, 4 hold (\"\": none)"),
     Key("heartbeat_setpoint_signal", str, "Setpoint", doc="depth setpoint in m (\"\": none)"),
 ))
 
@@ -126,6 +149,10 @@ BALLAST = Section("ballast", (
     Key("servo_stop_us", int, 1500, 800, 2200),
     Key("servo_inject_us", int, 1900, 800, 2200),
     Key("refresh_s", float, 1.0, 0.1, 60.0, doc="re-send the ballast state this often"),
+    Key("trim_when_disarmed", bool, False,
+        doc="keep running the controller and apply its ballast command while the vehicle is disarmed "
+            "(thrust stays neutral, and the PI then integrates what the thrusters would have taken); "
+            "off: ballast stopped and the controller frozen"),
     Key("ack_timeout_s", float, 1.0, 0.05, 10.0),
 ))
 
@@ -144,6 +171,9 @@ FAILSAFE = Section("failsafe", (
         doc="a depth reading unchanged, bit for bit, this long is a stuck sensor (0: off; for a sensor "
             "whose noise is above its resolution, so a good reading always moves)"),
     Key("depth_frozen_action", str, "surface", choices=ACTIONS),
+    Key("reset_after_s", float, 30.0, 0.0, 3600.0,
+        doc="a hold (the controller frozen, not in control) longer than this resets the controller when "
+            "control returns; a shorter one resumes from the frozen state"),
 ))
 
 LOG = Section("log", (

@@ -14,9 +14,20 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-ACTIONS = ("warn", "neutral", "surface")        # in order of severity
+ACTIONS = ("warn", "neutral", "surface")        # what a config may choose, in order of severity
+# "hold": thrust neutral and the controller frozen (not reset) while the vehicle is not
+# the daemon's to fly; it ranks between warn and neutral and is never a config choice.
+HOLD = "hold"
+_RANK = {a: i for i, a in enumerate(("warn", HOLD, "neutral", "surface"))}
 CAUSES = ("depth_stale", "depth_over_max", "heartbeat_lost", "depth_frozen")
-_RANK = {a: i for i, a in enumerate(ACTIONS)}
+# Causes decided outside this machine (from the autopilot's own state), set with set_external:
+# they enter and clear at once, with no recovery delay, since each is a state the autopilot
+# reports, not a noisy measurement.
+VEHICLE_CAUSES = ("vehicle_disarmed", "vehicle_mode", "pilot_override")
+SOURCE_CAUSES = ("depth_source_suspect",)
+ALL_CAUSES = CAUSES + VEHICLE_CAUSES + SOURCE_CAUSES
+# The action in force as a number: the trace's failsafe column and the CAN heartbeat's signal.
+FAILSAFE_CODES = {None: 0, "warn": 1, "neutral": 2, "surface": 3, HOLD: 4}
 _NONE: tuple = ()
 
 
@@ -45,9 +56,9 @@ class Transition:
 class Failsafes:
     def __init__(self, cfg: FailsafeConfig):
         self.cfg = cfg
-        self.active: dict[str, bool] = {c: False for c in CAUSES}
-        self._clear_since: dict[str, float | None] = {c: None for c in CAUSES}
-        self.entries = {c: 0 for c in CAUSES}
+        self.active: dict[str, bool] = {c: False for c in ALL_CAUSES}
+        self._clear_since: dict[str, float | None] = {c: None for c in ALL_CAUSES}
+        self.entries = {c: 0 for c in ALL_CAUSES}
         self._worst: str | None = None
         self.reconfigure(cfg)
 
@@ -58,8 +69,24 @@ class Failsafes:
         """New limits and actions (a parameter write); the state carries over."""
         self.cfg = cfg
         self._actions = {"depth_stale": cfg.depth_action, "depth_over_max": cfg.max_depth_action,
-                         "heartbeat_lost": cfg.heartbeat_action, "depth_frozen": cfg.frozen_action}
+                         "heartbeat_lost": cfg.heartbeat_action, "depth_frozen": cfg.frozen_action,
+                         "depth_source_suspect": cfg.depth_action}
+        for c in VEHICLE_CAUSES:
+            self._actions[c] = HOLD
         self._recompute()
+
+    def set_external(self, cause: str, on: bool, detail: str) -> Transition | None:
+        """A vehicle or source cause the daemon decided; the transition, or None if no change."""
+        if self.active[cause] == on:
+            return None
+        self.active[cause] = on
+        if on:
+            self.entries[cause] += 1
+        self._recompute()
+        return Transition(cause, on, detail)
+
+    def holding(self, cause: str) -> bool:
+        return self.active[cause]
 
     def action(self) -> str | None:
         """The most severe action among active causes, or None (normal control)."""

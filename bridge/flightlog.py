@@ -45,6 +45,7 @@ def tick_dict(rec: TickRecord) -> dict:
         "u2_n": None if out is None else out.u2_n, "ballast_cmd": rec.ballast_cmd, "pwm_cmd": rec.pwm_cmd,
         "saturated": None if out is None else out.saturated, "failsafe": rec.failsafe,
         "sample_age_s": _num(rec.sample_age_s), "lateness_s": rec.lateness_s,
+        "depth_rate_hz": _num(rec.depth_rate_hz), "autopilot": rec.autopilot,
     }
 
 
@@ -116,10 +117,11 @@ class FlightLog(Transport):
         else:
             self.lost += 1
 
-    def frame(self, buf: bytes) -> None:
-        """A raw MAVLink frame, sent or received (stamped now, in the tlog's convention)."""
+    def frame(self, buf: bytes, unix_s: float | None = None) -> None:
+        """A raw MAVLink frame, sent or received, stamped with its arrival (the kernel's receive
+        time, as the tlog's convention has it) or, when sent or without a stamp, now."""
         if len(self._frames) < QUEUE_MAX:
-            self._frames.append((time.time(), bytes(buf)))
+            self._frames.append((time.time() if unix_s is None else unix_s, bytes(buf)))
         else:
             self.lost += 1
 

@@ -21,6 +21,8 @@ import math
 import time
 from collections import deque
 
+from .autopilot_protocol import PARAM_BARO_PRIMARY, gnd_press_param, mode_number
+from .autopilot_watch import AutopilotState, ChannelEcho, DepthSourceCheck, RateMeter, StartSequence, StreamRequest
 from .config import ConfigError
 from .depth import DepthValidator
 from .transports import ActuatorSink, Transport
@@ -34,7 +36,12 @@ log = logging.getLogger("depth-bridge")
 # The messages _dispatch acts on (besides the configured depth source); any other
 # message ID is counted as rx_unused without being decoded.
 HANDLED = ("HEARTBEAT", "COMMAND_ACK", "PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET", "COMMAND_LONG",
-           "COMMAND_INT", "SET_POSITION_TARGET_LOCAL_NED")
+           "COMMAND_INT", "SET_POSITION_TARGET_LOCAL_NED", "STATUSTEXT", "RC_CHANNELS", "PARAM_VALUE", "SYS_STATUS")
+# The depth messages compared with each other by the depth-source check.
+CROSS_CHECKED = ("SCALED_PRESSURE2", "GLOBAL_POSITION_INT")
+PARAM_READ_RETRY_S = 1.0
+PARAM_READ_TRIES = 3
+TEXT_LOG_PER_S = 5.0      # the autopilot's STATUSTEXT: at most this many log lines a second, the rest counted
 DRAIN_MAX = 256          # messages handled per poll pass, so a flood cannot hold a tick
 _ALL = 0
 
@@ -95,6 +102,41 @@ class MavlinkNode(Transport, ActuatorSink):
         self._counters = Counters()
         # The depth source is a MAVLink message unless depth comes from another bus ("CAN").
         depth_msgs = {self.depth_source} if hasattr(mavlink, f"MAVLINK_MSG_ID_{self.depth_source}") else set()
+        # The autopilot as a real ArduSub: armed and mode from its HEARTBEAT, the depth stream
+        # asked for and measured, the thrust channel's echo, the depth source checked.
+        self.autopilot = AutopilotState()
+        # Arming and the mode matter only when the thrust goes through the autopilot.
+        on_mavlink = cfg["outputs"]["actuators"] == "mavlink"
+        self.start_seq = StartSequence(mode_number(m["mode"]) if m["mode"] and on_mavlink else None,
+                                       m["arm"] and on_mavlink)
+        if (m["arm"] or m["mode"]) and not on_mavlink:
+            log.info("[mavlink] arm and mode are left alone: the commands go on CAN, not through the autopilot")
+        self._start_failed_reported = False
+        self.depth_stream = None
+        self.depth_meter = RateMeter() if depth_msgs else None       # measured whether asked for or not
+        self.streams: list[StreamRequest] = []
+        if depth_msgs and d["rate_hz"] > 0:
+            self.depth_stream = StreamRequest(self.depth_source, d["rate_hz"], meter=self.depth_meter)
+            self.streams.append(self.depth_stream)
+        self.commands_on_mavlink = cfg["outputs"]["actuators"] == "mavlink"
+        self.echo = None
+        if self.commands_on_mavlink and m["rc_echo_rate_hz"] > 0 and not lockstep:
+            self.echo = ChannelEcho(cfg["thrusters"]["channels"][0], release_s=m["pilot_release_s"])
+            self._rc_stream = StreamRequest("RC_CHANNELS", m["rc_echo_rate_hz"])
+            self.streams.append(self._rc_stream)
+        self._echo_field = f"chan{cfg['thrusters']['channels'][0]}_raw"
+        self._last_stream_req: StreamRequest | None = None
+        self.source_check = None
+        self._surface_from_vehicle = d["surface_pressure_from_vehicle"]
+        self.surface_pressure_source = "config"
+        self._param_reads: dict[str, list] = {}      # autopilot parameter -> [last sent, tries]
+        if depth_msgs and d["check_source"] and self.depth_source in CROSS_CHECKED:
+            self.source_check = DepthSourceCheck(self.depth_source)
+            depth_msgs |= set(CROSS_CHECKED)
+        if depth_msgs and (d["check_source"] or self._surface_from_vehicle):
+            self._param_reads[PARAM_BARO_PRIMARY] = [None, 0]
+        self._text_tokens = TEXT_LOG_PER_S
+        self._text_t = 0.0
         self._wanted = msg_ids({*depth_msgs, *HANDLED})
         # The depth message, 10-50 times a second, skips pymavlink's message objects; not
         # with signing, whose checks (and unsigned-frame policy) stay pymavlink's.
@@ -106,6 +148,10 @@ class MavlinkNode(Transport, ActuatorSink):
         self.on_param_list = lambda: []
         self.on_param_set = lambda name, value: (False, "no parameters")
         self.on_setpoint = lambda depth_m: None
+        self.on_vehicle_change = lambda text: None           # armed/mode changes, as "armed", "mode ALT_HOLD"
+        self.on_autopilot_text = lambda severity, text: None  # the autopilot's own STATUSTEXT
+        self.on_start_failed = lambda reason: None            # [mavlink] arm/mode refused
+        self.on_pilot_override = lambda active, detail: None  # another writer on the thrust channel
         # Actuator output.
         t = cfg["thrusters"]
         self.thruster_channels = list(t["channels"])
@@ -135,12 +181,17 @@ class MavlinkNode(Transport, ActuatorSink):
 
     # -- receive ----------------------------------------------------------------
     def set_frame_sink(self, sink) -> None:
-        """Every frame sent or received goes to sink(bytes) as well (the flight log's .tlog)."""
+        """Every frame sent or received goes to sink(bytes, unix_s) as well (the flight log's .tlog).
+
+        A message sent on every link (HEARTBEAT, STATUSTEXT, a PARAM_VALUE after a write) is
+        logged once, as sent to the autopilot; what goes to one ground-station link alone is logged."""
         self._frame_sink = sink
         for c in self.links:
-            c.mav.set_send_callback(lambda m, s=sink: s(m.get_msgbuf()))
+            primary = c is self.ap
+            c.mav.set_send_callback(lambda m, s=sink, p=primary: (p or not self._fanout) and s(m.get_msgbuf()))
 
     _frame_sink = None
+    _fanout = False            # True while one message is being sent on every link
 
     def fds(self):
         return {fd: (lambda c=conn: self._drain(c)) for fd, conn in self._fds.items()}
@@ -156,6 +207,117 @@ class MavlinkNode(Transport, ActuatorSink):
             for c in self.links:
                 backlog |= self._drain(c)
             self._backlog = backlog
+        if self.autopilot.seen:
+            self._housekeeping(t_s)
+
+    # -- what a companion asks of a real ArduSub --------------------------------
+    def _housekeeping(self, now_s: float) -> None:
+        """Once the autopilot is heard: the start sequence, the stream requests, the parameter reads."""
+        seq = self.start_seq
+        nxt = seq.next_command(now_s, self.autopilot)
+        if nxt is not None:
+            cmd, params = nxt
+            p = list(params) + [0.0] * (7 - len(params))
+            self.ap.mav.command_long_send(self.ap_sys, self.ap_comp, cmd, 0, *p)
+            self._counters.inc("start_commands_sent")
+            log.info("asking the autopilot: %s %s", mavlink.enums["MAV_CMD"][cmd].name, params)
+        if seq.failed and not self._start_failed_reported:
+            self._start_failed_reported = True
+            log.error("%s", seq.failed)
+            self.statustext(mavlink.MAV_SEVERITY_ERROR, seq.failed)
+            self.on_start_failed(seq.failed)
+        for st in self.streams:
+            if st.due(now_s) and (not self.lockstep or st.requests == 0):
+                if st.requests:
+                    r = st.meter.rate_hz(now_s)
+                    log.info("%s arrives at %s, asked for %g Hz: asking again (a ground station may have reset "
+                             "the stream)", st.msg_name, "no rate" if r is None else f"{r:.1f} Hz", st.rate_hz)
+                    self._counters.inc("stream_rerequests")
+                self.ap.mav.command_long_send(self.ap_sys, self.ap_comp, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                              st.msg_id, st.interval_us, 0, 0, 0, 0, 0)
+                st.sent(now_s)
+                self._last_stream_req = st
+        for name, state in self._param_reads.items():
+            sent, tries = state
+            if tries == -1 or (sent is not None and now_s - sent < PARAM_READ_RETRY_S):
+                continue                     # given up, or waiting for the answer
+            if tries < PARAM_READ_TRIES:
+                self.ap.mav.param_request_read_send(self.ap_sys, self.ap_comp, name.encode(), -1)
+                state[0], state[1] = now_s, tries + 1
+            else:
+                state[1] = -1
+                log.warning("the autopilot did not answer PARAM_REQUEST_READ %s: %s", name,
+                            "the depth source is not checked against BARO_PRIMARY" if name == PARAM_BARO_PRIMARY
+                            else f"surface pressure stays {self._p0:g} hPa from the config")
+
+    @property
+    def surface_pressure_hpa(self) -> float:
+        """The surface pressure depths are taken from: the autopilot's, once it answered, else the config's."""
+        return self._p0
+
+    @property
+    def params_settled(self) -> bool:
+        """Every parameter read of the autopilot answered, or given up."""
+        return all(tries == -1 for _sent, tries in self._param_reads.values())
+
+    def depth_rate_hz(self, now_s: float) -> float | None:
+        """The measured rate of the depth message (None: not measured, or depth not on MAVLink)."""
+        return None if self.depth_meter is None else self.depth_meter.rate_hz(now_s)
+
+    def _param_value_in(self, msg) -> None:
+        """A PARAM_VALUE from the autopilot, answering one of our reads."""
+        name = msg.param_id
+        if name not in self._param_reads:
+            return
+        del self._param_reads[name]
+        v = msg.param_value
+        if name == PARAM_BARO_PRIMARY:
+            inst = int(round(v))
+            log.info("autopilot BARO_PRIMARY = %d (the depth sensor's baro instance)", inst)
+            if self.source_check is not None:
+                self.source_check.on_baro_primary(inst)
+            if self._surface_from_vehicle:
+                self._param_reads[gnd_press_param(inst)] = [None, 0]
+        elif name.startswith("BARO") and name.endswith("_GND_PRESS"):
+            hpa = v / 100.0
+            if 800.0 <= hpa <= 1200.0:
+                log.info("surface pressure from the autopilot's %s: %.2f hPa (config %.2f hPa)", name, hpa, self._p0)
+                self._p0 = hpa
+                self.surface_pressure_source = name
+            else:
+                log.warning("autopilot %s = %g Pa is not a surface pressure: keeping %.2f hPa from the config",
+                            name, v, self._p0)
+
+    def _statustext_in(self, msg) -> None:
+        text = msg.text if isinstance(msg.text, str) else msg.text.decode("utf-8", "replace")
+        text = text.rstrip("\x00")
+        self._counters.inc("autopilot_texts")
+        if "arm" in text.lower():
+            self.start_seq.last_text = text
+        now = time.monotonic()
+        self._text_tokens = min(TEXT_LOG_PER_S, self._text_tokens + (now - self._text_t) * TEXT_LOG_PER_S)
+        self._text_t = now
+        if self._text_tokens >= 1.0:
+            self._text_tokens -= 1.0
+            level = logging.WARNING if msg.severity <= mavlink.MAV_SEVERITY_WARNING else logging.INFO
+            log.log(level, "autopilot says: %s", text)
+        else:
+            self._counters.inc("autopilot_texts_not_logged")
+        self.on_autopilot_text(msg.severity, text)
+
+    def _rc_channels_in(self, msg) -> None:
+        if self.echo is None:
+            return
+        self._rc_stream.meter.arrive(self._arrival_t())
+        us = getattr(msg, self._echo_field, None)
+        if us is None or us in (0, RC_IGNORE):
+            return
+        change = self.echo.echo(self._arrival_t(), us)
+        if change is not None:
+            detail = (f"channel {self.echo.channel} reads {us} us, not what the daemon sent: another writer "
+                      f"(a topside joystick?); the daemon leaves the channel alone" if change else
+                      f"channel {self.echo.channel} at rest for {self.echo.release_s:g} s: the daemon takes it back")
+            self.on_pilot_override(change, detail)
 
     def _arrival_t(self) -> float:
         """The daemon-clock arrival time of the datagram being handled (asked of the kernel once:
@@ -194,17 +356,21 @@ class MavlinkNode(Transport, ActuatorSink):
                         self._rx_conn, self._rx_t = conn, None     # taken when a handler asks
                     if dropped:
                         self._bad("truncated", f"{dropped} bytes of an unfinished frame")
+                    unix = None
+                    if self._frame_sink is not None and self._kstamp[conn]:
+                        unix = last_rx_realtime_s(conn.port)      # the tlog's time: the arrival
                     if skipped:
                         handled += 1
                         self._counters.inc("rx_unused")
                         if self._frame_sink is not None:
-                            self._frame_sink(skipped)
+                            self._frame_sink(skipped, unix)
                         continue
                 else:
                     msg = conn.recv_msg()
                     if msg is None:
                         break
                     self._rx_conn, self._rx_t = None, self.stamp()
+                    unix = None
                     msgs = [msg]
             except Exception as e:          # pymavlink raises on some malformed input
                 if "signature" in str(e).lower():
@@ -216,7 +382,7 @@ class MavlinkNode(Transport, ActuatorSink):
             for msg in msgs:
                 handled += 1
                 if self._frame_sink is not None and msg.get_type() != "BAD_DATA":
-                    self._frame_sink(msg.get_msgbuf())
+                    self._frame_sink(msg.get_msgbuf(), unix)
                 try:
                     self._dispatch(conn, msg)
                 except Exception as e:      # a handler bug must not take the loop down
@@ -235,15 +401,35 @@ class MavlinkNode(Transport, ActuatorSink):
                 self.validator.reject("wrong_source")
                 return
             self._depth(msg)
+            if self.source_check is not None:
+                self._cross_check(msg)
+        elif mtype in CROSS_CHECKED:
+            if self.source_check is not None and (src_sys, src_comp) == (self.depth_sys, self.depth_comp):
+                self._cross_check(msg)
         elif mtype == "HEARTBEAT":
             if (src_sys, src_comp) == (self.ap_sys, self.ap_comp):
                 if self.ap_heartbeat_t is None:
                     log.info("autopilot %d/%d heartbeat seen (type %d)", src_sys, src_comp, msg.type)
                 self.ap_heartbeat_t = self.vehicle_heard_t = (self.heartbeat_stamp() if self.lockstep
                                                               else self._arrival_t())
+                changes = self.autopilot.update(msg.base_mode, msg.custom_mode, msg.system_status)
+                if changes:
+                    self.on_vehicle_change(", ".join(changes))
         elif mtype == "COMMAND_ACK":
             if (src_sys, src_comp) == (self.ap_sys, self.ap_comp):
                 self._ack(msg)
+        elif mtype == "STATUSTEXT":
+            if src_sys == self.ap_sys and src_comp == self.ap_comp:
+                self._statustext_in(msg)
+        elif mtype == "RC_CHANNELS":
+            if (src_sys, src_comp) == (self.ap_sys, self.ap_comp):
+                self._rc_channels_in(msg)
+        elif mtype == "PARAM_VALUE":
+            if (src_sys, src_comp) == (self.ap_sys, self.ap_comp):
+                self._param_value_in(msg)
+        elif mtype == "SYS_STATUS":
+            if self.source_check is not None and (src_sys, src_comp) == (self.ap_sys, self.ap_comp):
+                self.source_check.on_sys_status(msg.onboard_control_sensors_present)
         elif mtype in ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET"):
             if self._for_me(msg):
                 getattr(self, "_" + mtype.lower())(conn, msg)
@@ -256,7 +442,18 @@ class MavlinkNode(Transport, ActuatorSink):
                 self._setpoint(msg)
 
     def _for_me(self, msg) -> bool:
-        return msg.target_system == self.sysid and msg.target_component in (self.compid, _ALL)
+        """MAVLink's routing rule: a broadcast (system 0), or our system and our component or all (0)."""
+        ts = msg.target_system
+        return ts == _ALL or (ts == self.sysid and msg.target_component in (self.compid, _ALL))
+
+    def _cross_check(self, msg) -> None:
+        """The depth source against the other depth message (the check only reads, never feeds the loop)."""
+        chk = self.source_check
+        if msg.get_type() == "SCALED_PRESSURE2":
+            if math.isfinite(msg.press_abs):
+                chk.on_pressure_depth(pressure_to_depth_m(msg.press_abs, self._p0, self._rho, self._g))
+        else:
+            chk.on_position(msg.relative_alt, relative_alt_to_depth_m(msg.relative_alt))
 
     def _depth(self, msg) -> None:
         mtype = msg.get_type()
@@ -274,6 +471,8 @@ class MavlinkNode(Transport, ActuatorSink):
             t = stamp_ms / 1000.0
         else:
             t = self._arrival_t()
+        if self.depth_meter is not None and not self.lockstep:
+            self.depth_meter.arrive(t)
         reason = self.validator.offer(t, z, stamp_ms)
         if reason is None:
             self.last_stamp_ms = stamp_ms
@@ -318,34 +517,64 @@ class MavlinkNode(Transport, ActuatorSink):
         plist = self.on_param_list()
         names = [n for n, _ in plist]
         if pid not in names:
-            self.statustext(mavlink.MAV_SEVERITY_WARNING, f"unknown param {pid}"[:50])
+            self.statustext(mavlink.MAV_SEVERITY_WARNING, f"unknown param {pid}")
             return
         if not ok:
-            self.statustext(mavlink.MAV_SEVERITY_WARNING, text[:50])
+            self.statustext(mavlink.MAV_SEVERITY_WARNING, text)
         i = names.index(pid)
         # Answered with the value now in force, whether or not the write was taken.
-        for link in self.links:
-            self._param_value(link, pid, plist[i][1], i, len(plist))
+        self._fanout = True
+        try:
+            for link in self.links:
+                self._param_value(link, pid, plist[i][1], i, len(plist))
+        finally:
+            self._fanout = False
 
     # -- send ---------------------------------------------------------------------
     def heartbeat(self, state: int) -> None:
-        for c in self.links:
-            c.mav.heartbeat_send(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, state)
+        self._fanout = True
+        try:
+            for c in self.links:
+                c.mav.heartbeat_send(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, state)
+        finally:
+            self._fanout = False
 
     def statustext(self, severity: int, text: str) -> None:
-        for c in self.links:
-            c.mav.statustext_send(severity, text[:50].encode())
+        """One STATUSTEXT on every link; a text over 50 characters in MAVLink 2 chunks (id, chunk_seq)."""
+        data = text.encode("utf-8", "replace")
+        chunks = [data[i:i + 50] for i in range(0, len(data), 50)] or [b""]
+        if len(chunks) > 1:
+            self._text_id = self._text_id % 65535 + 1
+        tid = self._text_id if len(chunks) > 1 else 0
+        self._fanout = True
+        try:
+            for c in self.links:
+                for seq, chunk in enumerate(chunks):
+                    c.mav.statustext_send(severity, chunk, tid, seq)
+                if len(chunks) > 1 and len(chunks[-1]) == 50:
+                    c.mav.statustext_send(severity, b"", tid, len(chunks))   # the terminating empty chunk
+        finally:
+            self._fanout = False
+
+    _text_id = 0
 
     # -- the Transport and ActuatorSink roles ------------------------------------------
     def send_commands(self, ballast_cmd: int, pwm_cmd: int, t_s: float, force: bool = False) -> None:
-        self.send_thrusters(pwm_cmd)
+        self.send_thrusters(pwm_cmd, t_s)
         self.send_ballast(ballast_cmd, t_s, force=force)
+
+    @property
+    def yielding(self) -> bool:
+        """Is channel 3 someone else's now?  Another writer on it, or an armed vehicle in a mode
+        where ArduSub's own depth loop reads it as a climb rate (ALT_HOLD, SURFACE, ...)."""
+        ap = self.autopilot
+        return (self.echo is not None and self.echo.active) or (ap.seen and ap.armed and not ap.heave_ok)
 
     def check(self, t_s: float) -> None:
         self.check_acks(t_s)
 
     def on_event(self, kind: str, text: str, severity: str = "info") -> None:
-        if kind in ("failsafe_entered", "failsafe_cleared", "stop", "setpoint_refused"):
+        if kind in ("failsafe_entered", "failsafe_cleared", "stop", "setpoint_refused", "depth_source_refused"):
             sev = {"critical": mavlink.MAV_SEVERITY_CRITICAL, "warning": mavlink.MAV_SEVERITY_WARNING}.get(
                 severity, mavlink.MAV_SEVERITY_NOTICE)
             self.statustext(sev, text)
@@ -353,20 +582,38 @@ class MavlinkNode(Transport, ActuatorSink):
     def counters(self) -> dict:
         return dict(self._counters)
 
-    def send_thrusters(self, pwm_pct: int) -> None:
-        ch = override_channels(self.thruster_channels, pwm_pct_to_us(self._pwm_sign * pwm_pct))
+    def send_thrusters(self, pwm_pct: int, t_s: float = math.inf) -> None:
+        """One RC_CHANNELS_OVERRIDE; the thrust channels left alone (ignored) while yielding."""
+        if self.yielding:
+            ch = override_channels(self.thruster_channels, RC_IGNORE)
+            if self.echo is not None and not self.echo.active:
+                self.echo.forget()            # nothing of ours in force to compare with
+        else:
+            us = pwm_pct_to_us(self._pwm_sign * pwm_pct)
+            ch = override_channels(self.thruster_channels, us)
+            if self.echo is not None:
+                self.echo.sent(self.stamp() if t_s == math.inf else t_s, us)
         self.ap.mav.rc_channels_override_send(self.ap_sys, self.ap_comp, *ch)
 
+    def release(self) -> None:
+        self.release_thrusters()
+
     def release_thrusters(self) -> None:
-        """Neutral, then give the channels back (0 releases channels 1-8)."""
-        self.send_thrusters(0)
-        ch = [0 if v != RC_IGNORE and i < 8 else v for i, v in enumerate(override_channels(self.thruster_channels, 0))]
+        """Give the thrust channels back to the autopilot: 0 releases channels 1-8, UINT16_MAX - 1 9-18."""
+        ch = override_channels(self.thruster_channels, 0)
+        for c in self.thruster_channels:
+            if c > 8:
+                ch[c - 1] = RC_IGNORE - 1
         self.ap.mav.rc_channels_override_send(self.ap_sys, self.ap_comp, *ch)
 
     def send_ballast(self, cmd: int, now_s: float, force: bool = False) -> bool:
         """On change, and refreshed every refresh_s; returns True if it sent."""
         b = self.ballast_cfg
         if not force and cmd == self.ballast_sent and now_s - self.ballast_sent_t < b["refresh_s"]:
+            return False
+        if self.ap_heartbeat_t is None and not force:
+            # Nobody there yet: nothing would answer.  The state goes out with the first tick
+            # after the autopilot's heartbeat (ballast_sent is still unset).
             return False
         mav = self.ap.mav
         if b["method"] == "relay":
@@ -386,8 +633,7 @@ class MavlinkNode(Transport, ActuatorSink):
             self.pending_acks.append((mavlink.MAV_CMD_DO_SET_SERVO, now_s + b["ack_timeout_s"],
                                       f"servo {b['servo']}={us}"))
         if self.ap_heartbeat_t is None:
-            # Nobody there yet: nothing can answer.  Sent anyway (it costs nothing),
-            # but an unanswered command only counts once the autopilot has spoken.
+            # The stop on exit before any heartbeat: sent anyway, but nothing will answer it.
             self.pending_acks.clear()
         if len(self.pending_acks) > 64:           # bounded: the oldest are given up
             self.pending_acks.popleft()
@@ -397,6 +643,21 @@ class MavlinkNode(Transport, ActuatorSink):
         return True
 
     def _ack(self, msg) -> None:
+        if msg.command in (mavlink.MAV_CMD_COMPONENT_ARM_DISARM, mavlink.MAV_CMD_DO_SET_MODE):
+            self._counters.inc("start_acks")
+            if self.start_seq.on_ack(msg.command, msg.result) is None and msg.result == mavlink.MAV_RESULT_ACCEPTED \
+                    and self.start_seq.pending == msg.command:
+                changes = self.autopilot.accepted(msg.command, self.start_seq.mode)
+                if changes:
+                    self.on_vehicle_change(", ".join(changes))
+            return
+        if msg.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+            st = self._last_stream_req
+            if st is not None:
+                st.acked(msg.result)
+                if msg.result != mavlink.MAV_RESULT_ACCEPTED:
+                    self._report_ack(f"SET_MESSAGE_INTERVAL {st.msg_name} refused: result {msg.result}")
+            return
         for i, (cmd, deadline, what) in enumerate(self.pending_acks):
             if cmd == msg.command:
                 del self.pending_acks[i]

@@ -35,6 +35,8 @@ class TickRecord(NamedTuple):
     failsafe: str | None           # the action in force, or None
     sample_age_s: float | None
     lateness_s: float
+    depth_rate_hz: float | None = None   # the depth message's measured rate
+    autopilot: str | None = None         # the autopilot as its HEARTBEAT shows it ("armed MANUAL")
 
 
 class Transport(ABC):
@@ -79,3 +81,6 @@ class ActuatorSink(ABC):
     def send_neutral(self) -> None:
         """Thrusters neutral, ballast stopped: the safe state."""
         self.send_commands(0, 0, math.inf, force=True)
+
+    def release(self) -> None:
+        """On a clean exit, after neutral: hand the outputs back (an RC override released)."""

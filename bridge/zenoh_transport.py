@@ -48,7 +48,7 @@ CLOSE_JOIN_S = 2.0
 
 TELEMETRY_FIELDS = ("schema", "kind", "vehicle", "seq", "t_s", "wall_time_s", "depth_m", "setpoint_m", "error_m",
                     "u_c_n", "u1_kg_s", "u2_n", "ballast_cmd", "pwm_cmd", "saturated", "in_control", "failsafe",
-                    "sample_age_s", "lateness_s")
+                    "sample_age_s", "lateness_s", "depth_rate_hz", "autopilot")
 EVENT_FIELDS = ("schema", "kind", "vehicle", "seq", "t_s", "wall_time_s", "event", "severity", "text")
 
 
@@ -74,7 +74,8 @@ def telemetry_record(vehicle: str, seq: int, rec: TickRecord, wall_s: float) -> 
             "t_s": _num(rec.t_s), "wall_time_s": wall_s, "depth_m": depth, "setpoint_m": sp, "error_m": err,
             "u_c_n": uc, "u1_kg_s": u1, "u2_n": u2, "ballast_cmd": int(rec.ballast_cmd), "pwm_cmd": int(rec.pwm_cmd),
             "saturated": sat, "in_control": out is not None, "failsafe": rec.failsafe,
-            "sample_age_s": _num(rec.sample_age_s), "lateness_s": _num(rec.lateness_s)}
+            "sample_age_s": _num(rec.sample_age_s), "lateness_s": _num(rec.lateness_s),
+            "depth_rate_hz": _num(rec.depth_rate_hz), "autopilot": rec.autopilot}
 
 
 def dumps(doc: dict) -> str:
@@ -285,6 +286,7 @@ class ZenohTransport(Transport):
             "state": state,
             "failsafe_causes": sorted(k for k, on in d.failsafes.active.items() if on),
             "mission_started": d.mission_t0 is not None,
+            "autopilot": d.autopilot_status(),
             "config": {
                 "file": str(c.path), "allocation": c.controller.allocation, "rate_hz": c.controller.rate_hz,
                 "speedup": d.clock.speedup, "lockstep": d.lockstep,

@@ -18,7 +18,7 @@ from pathlib import Path
 from .metrics import figures
 from .plot import plot_runs
 from .scenarios import SCENARIOS, RunResult, run
-from .sitl import free_tcp_port, free_udp_port, from_first_sample, read_trace, start, stop, write_config
+from .sitl import free_tcp_port, free_udp_port, from_first_control, read_trace, start, stop, write_config
 from .vehicle_config import load_vehicle
 
 FIGS = ("rms_error_m", "max_abs_error_m", "final_error_m", "thruster_impulse_n_s", "pwm_changes",
@@ -74,7 +74,7 @@ def fly(out: Path, scenario: str = "paper-neutral", speedup: float = 10.0, quiet
             brc = stop(bridge)
         vrc = stop(vehicle)
     summary = json.loads(vjson.read_text()) if vjson.exists() else {}
-    return from_first_sample(read_trace(btrace)), summary, (brc, vrc)
+    return from_first_control(read_trace(btrace)), summary, (brc, vrc)
 
 
 def live_figures(trace, summary, dt_s: float, alpha2_n: float) -> dict:

@@ -60,7 +60,7 @@ def test_most_severe_action_wins_and_warn_keeps_control():
     assert f.action() == "warn"
     f.update(1, 5.0, None, 4.0)
     assert f.action() == "neutral"
-    assert f.entries == {"depth_stale": 1, "depth_over_max": 0, "heartbeat_lost": 1, "depth_frozen": 0}
+    assert {k: v for k, v in f.entries.items() if v} == {"depth_stale": 1, "heartbeat_lost": 1}
 
 
 def test_a_frozen_reading_is_a_failsafe_only_when_enabled_and_only_while_samples_are_fresh():

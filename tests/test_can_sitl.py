@@ -73,7 +73,7 @@ def test_flies_to_a_fixed_depth_with_depth_and_commands_on_can(procs, tmp_path):
     assert wait_exit(b, 15) == 0, procs.log("bridge")
     v.send_signal(signal.SIGTERM)
     assert wait_exit(v, 5) == 0
-    tr = sitl.from_first_sample(sitl.read_trace(tmp_path / "bridge.csv"))
+    tr = sitl.from_first_control(sitl.read_trace(tmp_path / "bridge.csv"))
     assert len(tr["t_s"]) > 550
     assert np.all(np.isfinite(tr["depth_m"])) and np.all(tr["failsafe"] == 0)
     assert tr["depth_m"][0] == pytest.approx(3.0, abs=1e-3)
@@ -144,12 +144,15 @@ def test_depth_on_mavlink_and_commands_on_can(procs, tmp_path):
     assert wait_exit(b, 15) == 0, procs.log("bridge")
     v.send_signal(signal.SIGTERM)
     assert wait_exit(v, 5) == 0
-    tr = sitl.from_first_sample(sitl.read_trace(tmp_path / "bridge.csv"))
+    tr = sitl.from_first_control(sitl.read_trace(tmp_path / "bridge.csv"))
     assert np.all(tr["failsafe"] == 0) and tr["depth_m"][0] == pytest.approx(3.0, abs=2e-3)
     assert np.abs(tr["depth_m"] - 4.0).min() < 0.2
     s = json.loads((tmp_path / "vehicle.json").read_text())
     assert s["can"]["thruster_received"] > 350 and s["can"].get("depth_sent", 0) == 0      # depth went on MAVLink
-    assert s["counters"]["overrides_received"] == 0 and s["counters"]["commands_acked"] == 0   # commands on CAN
+    # commands on CAN: no override, no relay or servo command, no arming over MAVLink (only the
+    # depth stream asked for)
+    assert s["counters"]["overrides_received"] == 0, s["counters"]
+    assert s["applied"]["ballast_source"] == "can" and s["armed"] is False, s["applied"]
     c = daemon_counters(procs.log("bridge"))
     assert c.get("rx_depth", 0) == 0 and c["rx_status"] > 0
 
@@ -189,7 +192,7 @@ def test_hub_killed_and_restarted_daemon_and_vehicle_reconnect(procs, tmp_path):
     v = start_vehicle(procs, "--initial-depth", "5", "--speedup", "5", "--can", "--can-config", str(cfg),
                       "--can-connect", f"127.0.0.1:{port}")
     b = procs.bridge(cfg, "--speedup", "5", "--duration", "30")
-    assert sitl.wait_for(lambda: "first valid depth sample" in procs.log("bridge"), 10), procs.log("bridge")
+    assert sitl.wait_for(lambda: "in control at" in procs.log("bridge"), 10), procs.log("bridge")
     time.sleep(1.5)
     hub.send_signal(signal.SIGKILL)
     hub.wait(5)

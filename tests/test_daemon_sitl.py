@@ -142,11 +142,13 @@ def test_depth_dropout_enters_failsafe_within_timeout_and_recovers(procs, tmp_pa
         if m is not None:
             texts.append(m.text)
     assert wait_exit(b, 10) == 0, procs.log("bridge")
-    tr = sitl.from_first_sample(sitl.read_trace(tmp_path / "bridge.csv"))
+    tr = sitl.from_first_control(sitl.read_trace(tmp_path / "bridge.csv"))
     fs = tr["failsafe"]
     enter = _first(fs, lambda a: a == 3)
     assert enter is not None, "no failsafe during the dropout"
-    assert tr["t_s"][enter] - tr["t_s"][0] > 9.0 and not fs[:enter].any()       # flying until the dropout
+    # flying until the dropout (at 10 s of the vehicle's time; the daemon is in control about a
+    # second after the vehicle starts: its heartbeat, arming, the depth-source check)
+    assert tr["t_s"][enter] - tr["t_s"][0] > 8.0 and not fs[:enter].any()
     # Entered on the first tick whose sample is older than the 1 s timeout.
     assert 1.0 < tr["sample_age_s"][enter] <= 1.0 + 0.25
     assert tr["sample_age_s"][enter - 1] <= 1.0
@@ -186,7 +188,7 @@ def test_heartbeat_loss_failsafe(procs, tmp_path):
     procs.wait_running()
     procs.vehicle(port, "--initial-depth", "5", "--speedup", "5", "--fault", "heartbeat-loss:10:20")
     assert wait_exit(b, 30) == 0, procs.log("bridge")
-    tr = sitl.from_first_sample(sitl.read_trace(tmp_path / "bridge.csv"))
+    tr = sitl.from_first_control(sitl.read_trace(tmp_path / "bridge.csv"))
     assert len(tr["t_s"]) > 250, "the vehicle started too late to see the loss and the recovery"
     on = tr["failsafe"] == 2
     runs = _runs(on)
@@ -211,8 +213,10 @@ def test_max_depth_failsafe_surfaces_and_recovers_with_hysteresis(procs, tmp_pat
                      failsafe={"max_depth_m": 6.0, "max_depth_hysteresis_m": 0.5, "recovery_s": 1.0,
                                "surface_pwm_pct": -50})
     b = procs.bridge(cfg, "--speedup", "10", "--duration", "40")
-    assert wait_exit(b, 15) == 0, procs.log("bridge")
-    tr = sitl.from_first_sample(sitl.read_trace(tmp_path / "bridge.csv"))
+    assert wait_exit(b, 60) == 0, procs.log("bridge")
+    trace = sitl.read_trace(tmp_path / "bridge.csv")
+    heard = int(np.flatnonzero(np.isfinite(trace["depth_m"]))[0])
+    tr = {k: v[heard:] for k, v in trace.items()}              # never in control before the failsafe
     on = tr["failsafe"] == 3
     first = _first(on, lambda a: a)
     assert first == 0                                          # at 7 m from the first sample on
@@ -243,6 +247,12 @@ def test_param_list_and_set_round_trip(procs, tmp_path, mav_client):
     assert all(m.param_count == len(PARAMS) for m in got.values())
     assert got["CTL_K_PI"].param_value == pytest.approx(0.1201, rel=1e-6)
     assert got["CTL_RATE_HZ"].param_value == 10.0
+    # MAVLink's routing: a broadcast (what MAVProxy sends without a target) and one to our
+    # system's component 0 are for us too; one to another system is not.
+    for ts, tc, answered in ((0, 0, True), (255, 0, True), (7, 0, False), (255, 42, False)):
+        gcs.mav.param_request_read_send(ts, tc, b"CTL_TAU_PI", -1)
+        m = recv_until(gcs, lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == "CTL_TAU_PI", 1.5)
+        assert (m is not None) == answered, (ts, tc)
 
     def set_and_read(name, value):
         gcs.mav.param_set_send(255, 191, name.encode(), value, mavlink.MAV_PARAM_TYPE_REAL32)
@@ -289,10 +299,13 @@ def test_sigterm_sends_neutral_and_exits_zero(procs, tmp_path, mav_client):
     cfg = bridge_cfg(tmp_path, port, setpoint={"source": "fixed", "depth_m": 8.0})
     b = procs.bridge(cfg)
     p = depth_to_pressure_hpa(2.0, 1013.25, 1025.0, 9.81)       # 6 m too shallow: full effort down
+    armed = mavlink.MAV_MODE_FLAG_SAFETY_ARMED | mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
     overrides = []
     t0 = time.monotonic()
-    while time.monotonic() - t0 < 3.0:
-        ap.mav.heartbeat_send(mavlink.MAV_TYPE_SUBMARINE, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 4)
+    # Until the daemon pushes down hard (ArduSub's channel 3: below 1500 us is down), however
+    # long its start takes on a loaded machine.
+    while time.monotonic() - t0 < 60.0 and not (overrides and min(overrides[-3:]) < 1400):
+        ap.mav.heartbeat_send(mavlink.MAV_TYPE_SUBMARINE, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, armed, 19, 4)
         ap.mav.scaled_pressure2_send(int((time.monotonic() - t0) * 1000), p, 0, 1500)
         m = ap.recv_match(blocking=True, timeout=0.05)
         while m is not None:
@@ -301,10 +314,10 @@ def test_sigterm_sends_neutral_and_exits_zero(procs, tmp_path, mav_client):
             elif m.get_type() == "COMMAND_LONG":
                 ap.mav.command_ack_send(m.command, mavlink.MAV_RESULT_ACCEPTED, 0, 0, 255, 191)
             m = ap.recv_match(blocking=False)
-    assert overrides and max(overrides) > 1500                 # pushing down
+    assert overrides and min(overrides[-3:]) < 1400, overrides[-20:]
     b.send_signal(signal.SIGTERM)
-    last_rc, relays = None, {}
-    end = time.monotonic() + 3
+    after, relays = [], {}
+    end = time.monotonic() + 10
     while time.monotonic() < end:
         m = ap.recv_match(blocking=True, timeout=0.1)
         if m is None:
@@ -312,11 +325,12 @@ def test_sigterm_sends_neutral_and_exits_zero(procs, tmp_path, mav_client):
                 break
             continue
         if m.get_type() == "RC_CHANNELS_OVERRIDE":
-            last_rc = m.chan3_raw
+            after.append(m.chan3_raw)
         elif m.get_type() == "COMMAND_LONG" and m.command == mavlink.MAV_CMD_DO_SET_RELAY:
             relays[int(m.param1)] = m.param2
     assert wait_exit(b, 5) == 0
-    assert last_rc == 1500
+    # neutral (three times), then channel 3 released (0) so the autopilot's own inputs count again
+    assert after[-4:] == [1500, 1500, 1500, 0], after[-10:]
     assert relays == {0: 0.0, 1: 0.0}                          # valve closed, pump off
 
 
@@ -325,11 +339,10 @@ def test_sigint_also_exits_zero_with_neutral(procs, tmp_path):
     procs.vehicle(port, "--initial-depth", "5", "--speedup", "5")
     cfg = bridge_cfg(tmp_path, port, setpoint={"source": "fixed", "depth_m": 9.0})
     b = procs.bridge(cfg, "--speedup", "5")
-    time.sleep(2.0)
+    assert sitl.wait_for(lambda: "in control at" in procs.log("bridge"), 60), procs.log("bridge")
     b.send_signal(signal.SIGINT)
-    assert wait_exit(b, 5) == 0
+    assert wait_exit(b, 10) == 0
     v = procs.procs[0]
-    time.sleep(0.3)
     v.send_signal(signal.SIGTERM)
     assert wait_exit(v, 5) == 0
     summary = json.loads((tmp_path / "vehicle.json").read_text())
@@ -348,7 +361,7 @@ def test_depth_sources_and_servo_ballast(procs, tmp_path, source):
                      setpoint={"source": "fixed", "depth_m": 4.0}, failsafe={"startup_timeout_s": 30.0})
     b = procs.bridge(cfg, "--speedup", "10", "--duration", "60")
     assert wait_exit(b, 15) == 0, procs.log("bridge")
-    tr = sitl.from_first_sample(sitl.read_trace(tmp_path / "bridge.csv"))
+    tr = sitl.from_first_control(sitl.read_trace(tmp_path / "bridge.csv"))
     assert np.all(tr["failsafe"] == 0)
     assert tr["depth_m"][0] == pytest.approx(3.0, abs=2e-3)
     assert abs(tr["depth_m"][-1] - 4.0) < 0.6            # it went down towards 4 m
@@ -363,7 +376,7 @@ def test_denied_ballast_commands_are_reported(procs, tmp_path):
     cfg = bridge_cfg(tmp_path, port, ballast={"valve_relay": 5}, setpoint={"source": "fixed", "depth_m": 3.0})
     b = procs.bridge(cfg, "--speedup", "5", "--duration", "5")
     assert wait_exit(b, 10) == 0
-    assert "relay 5=0 refused: MAV_RESULT_DENIED" in procs.log("bridge")
+    assert "relay 5=0 refused: MAV_RESULT_FAILED" in procs.log("bridge")      # ArduSub: relay not configured
 
 
 def _run_cli(*args, timeout=20):

@@ -73,8 +73,10 @@ def test_telemetry_at_50_hz_nothing_lost_documented_fields_and_status(procs, tmp
     arrivals = np.array([i[0] for i in tel])
     rate = (len(arrivals) - 1) / (arrivals[-1] - arrivals[0])
     assert 47.0 < rate < 53.0, rate
-    ok = [r for r in recs if r["in_control"]]
-    assert len(ok) > 0.95 * len(recs)
+    # In control from the first tick it could be (the vehicle armed, the source checked) on.
+    first = next(i for i, r in enumerate(recs) if r["in_control"])
+    ok = [r for r in recs[first:] if r["in_control"]]
+    assert len(ok) > 0.95 * len(recs[first:]) and first < 0.25 * len(recs)     # arming: a heartbeat or two
     r = ok[-1]
     assert isinstance(r["depth_m"], float) and r["setpoint_m"] == 6.0
     assert r["error_m"] == pytest.approx(r["setpoint_m"] - r["depth_m"])
@@ -82,7 +84,13 @@ def test_telemetry_at_50_hz_nothing_lost_documented_fields_and_status(procs, tmp
     assert 0.0 <= r["sample_age_s"] < 0.2 and 0.0 <= r["lateness_s"] < 0.02
     # Start and stop events, documented fields.
     ev = col.records("events")
-    assert [e["event"] for e in ev] == ["start", "stop"]
+    # start and stop, and between them only the autopilot armed by the daemon at start (the
+    # hold while it was disarmed, its own STATUSTEXT), no other failsafe
+    kinds = [e["event"] for e in ev]
+    assert kinds[0] == "start" and kinds[-1] == "stop", kinds
+    between = [e for e in ev[1:-1] if not (e["event"] in ("vehicle", "autopilot_text")
+                                           or "vehicle_disarmed" in e["text"])]
+    assert between == [], between
     assert all(tuple(e) == EVENT_FIELDS for e in ev)
     assert col.select("alive", "alive")
 
@@ -103,9 +111,13 @@ def test_failsafe_entry_and_exit_are_events_and_visible_in_telemetry(procs, tmp_
     procs.vehicle(uport, "--initial-depth", "5", "--speedup", "5", "--fault", "depth-dropout:10:13")
     assert _wait_exit(b, 25) == 0, procs.log("bridge")
     assert col.wait(lambda c: any(e["event"] == "stop" for e in c.records("events")), 3)
-    ev = col.records("events")
+    every = col.records("events")
+    assert [e["seq"] for e in every] == list(range(1, len(every) + 1))
+    # The dropout's, among the autopilot's own (disarmed at boot, armed by the daemon, its texts).
+    ev = [e for e in every if e["event"] in ("start", "stop") or "depth_stale" in e["text"]]
     kinds = [e["event"] for e in ev]
     assert kinds == ["start", "failsafe_entered", "failsafe_cleared", "stop"], kinds
+    assert any(e["event"] == "autopilot_text" and e["text"] == "Arming motors" for e in every), every
     entered, cleared = ev[1], ev[2]
     assert entered["severity"] == "critical" and "depth_stale" in entered["text"] and "surface" in entered["text"]
     assert cleared["severity"] == "notice" and "depth_stale cleared" in cleared["text"]
@@ -113,7 +125,6 @@ def test_failsafe_entry_and_exit_are_events_and_visible_in_telemetry(procs, tmp_
     tel = col.records("telemetry")
     t_first = next(r["t_s"] for r in tel if r["depth_m"] is not None)
     assert 10.0 < entered["t_s"] - t_first < 12.5 and cleared["t_s"] > entered["t_s"] + 2.0, (entered, t_first)
-    assert [e["seq"] for e in ev] == [1, 2, 3, 4]
     during = [r for r in tel if entered["t_s"] <= r["t_s"] < cleared["t_s"]]
     assert during and all(r["failsafe"] == "surface" and r["ballast_cmd"] == -1 and not r["in_control"]
                           for r in during)
