@@ -105,6 +105,21 @@ class RateMeter:
             self.first_t = t_s
         self.last_t = t_s
 
+    def interval_rate_hz(self) -> float | None:
+        """The rate from the intervals between the arrivals in the window ending at the last one
+        (not at now: a stream that stopped keeps the rate it had)."""
+        if self.last_t is None:
+            return None
+        lo = self.last_t - self.window_s
+        size = len(self._t)
+        k, oldest = 0, self.last_t
+        for i in range(max(0, self._n - size), self._n):
+            t = self._t[i % size]
+            if t > lo:
+                k += 1
+                oldest = min(oldest, t)
+        return (k - 1) / (self.last_t - oldest) if k >= 3 and self.last_t > oldest else None
+
     def rate_hz(self, now_s: float) -> float | None:
         """Arrivals per second over the window ending now; None before any arrival."""
         if self.first_t is None:
@@ -184,53 +199,44 @@ class StreamRequest:
 class ChannelEcho:
     """Another writer on one RC channel, from RC_CHANNELS' echo of the value in force.
 
-    Each override sent is remembered with its time; an echo must equal one
-    of the values sent in the last ``window_s`` (or the last one before
-    that, still in force).  ``enter_n`` mismatches within ``window_s * 4``
-    make it active; while active (the daemon leaves the channel alone) it
-    clears once the echo has rested at neutral for ``release_s``.
+    The echo must equal one of the last ``keep`` values the daemon sent (a
+    second of overrides at 10 Hz, and more: an echo comes back late on a busy
+    machine or at a speedup, so the match is by value, not by time).  The
+    daemon's thrust moves in 40 us steps; a joystick's values are not those.
+    ``enter_n`` mismatching echoes in a row make it active; while active (the
+    daemon leaves the channel alone) it clears once the echo has rested at
+    neutral for ``release_s``.
     """
 
-    def __init__(self, channel: int, *, window_s: float = 0.6, enter_n: int = 2, release_s: float = 5.0,
-                 neutral_us: int = 1500, size: int = 64):
+    def __init__(self, channel: int, *, keep: int = 30, enter_n: int = 3, release_s: float = 5.0,
+                 neutral_us: int = 1500):
         self.channel = channel
-        self.window_s = window_s
         self.enter_n = enter_n
         self.release_s = release_s
         self.neutral_us = neutral_us
-        self._t = array("d", bytes(8 * size))
-        self._us = array("l", bytes(array("l").itemsize * size))
+        self._us = array("l", bytes(array("l").itemsize * keep))
         self._n = 0
-        self._mismatch_t: list[float] = []
+        self._run = 0
         self.active = False
         self._neutral_since: float | None = None
         self.last_echo_us: int | None = None
         self.mismatches = 0
 
     def sent(self, t_s: float, us: int) -> None:
-        i = self._n % len(self._t)
-        self._t[i] = t_s
-        self._us[i] = us
+        self._us[self._n % len(self._us)] = us
         self._n += 1
 
     def forget(self) -> None:
         """Nothing of ours is in force any more (the daemon left the channel alone)."""
         self._n = 0
-        self._mismatch_t.clear()
+        self._run = 0
 
-    def _matches(self, t_s: float, us: int) -> bool:
-        size = len(self._t)
-        lo = t_s - self.window_s
-        before = None
-        for j in range(self._n - 1, max(-1, self._n - size - 1), -1):
-            i = j % size
-            if self._t[i] > lo:
-                if self._us[i] == us:
-                    return True
-            else:
-                before = self._us[i]
-                break
-        return before == us
+    def _matches(self, us: int) -> bool:
+        n = min(self._n, len(self._us))
+        for i in range(n):
+            if self._us[i] == us:
+                return True
+        return False
 
     def echo(self, t_s: float, us: int) -> bool | None:
         """Take one echo; True when the state became active, False when it cleared, else None."""
@@ -242,21 +248,19 @@ class ChannelEcho:
                 if t_s - self._neutral_since >= self.release_s:
                     self.active = False
                     self._neutral_since = None
-                    self._mismatch_t.clear()
+                    self._run = 0
                     return False
             else:
                 self._neutral_since = None
             return None
-        if self._n == 0 or t_s - self._t[0] < self.window_s:
+        if self._n < 2:
             return None                # nothing of ours in force yet
-        if self._matches(t_s, us):
+        if self._matches(us):
+            self._run = 0
             return None
         self.mismatches += 1
-        m = self._mismatch_t
-        m.append(t_s)
-        while m and t_s - m[0] > 4 * self.window_s:
-            del m[0]
-        if len(m) >= self.enter_n:
+        self._run += 1
+        if self._run >= self.enter_n:
             self.active = True
             self._neutral_since = None
             return True
@@ -292,10 +296,10 @@ class DepthSourceCheck:
 
     @property
     def settled(self) -> bool:
-        """Has the check an answer for now: a verdict, or SYS_STATUS heard and both depths seen and
-        not suspicious?"""
-        return self.verdict is not None or (self.sensor_present is not None and self.pressure_m is not None
-                                            and self.position_m is not None and self._run == 0)
+        """Has the check an answer for now: a verdict, or both depths seen and not suspicious?
+        (SYS_STATUS, at 2 Hz, is waited for separately: see ``sensor_present``.)"""
+        return self.verdict is not None or (self.pressure_m is not None and self.position_m is not None
+                                            and self._run == 0)
 
     def on_sys_status(self, sensors_present: int) -> str | None:
         """ArduSub reports ABSOLUTE_PRESSURE present in SYS_STATUS only when a depth sensor was
@@ -411,5 +415,13 @@ class StartSequence:
             return None
         name = mavlink.enums["MAV_RESULT"][result].name if result in mavlink.enums["MAV_RESULT"] else str(result)
         what = "arming" if command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM else f"mode {mode_name(self.mode)}"
-        self.failed = f"{what} refused by the autopilot: {name}" + (f" ({self.last_text})" if self.last_text else "")
+        self.failed = f"{what} refused by the autopilot: {name.removeprefix('MAV_RESULT_')}"
         return self.failed
+
+    @property
+    def reason(self) -> str | None:
+        """Why the sequence failed, with the autopilot's own words (its STATUSTEXT may come just
+        after the ACK, so this is read when the failure is reported, not when the ACK came)."""
+        if self.failed is None:
+            return None
+        return self.failed + (f" ({self.last_text})" if self.last_text and "refused" in self.failed else "")

@@ -306,7 +306,7 @@ class Daemon:
             # Control waits for the check's first answers: BARO_PRIMARY (answered or given
             # up), and a few pairs of the two depth messages, or SOURCE_CHECK_WAIT_S.
             waited = self._first_sample_t is not None and t_s - self._first_sample_t >= SOURCE_CHECK_WAIT_S
-            if waited or (node.params_settled and chk.settled):
+            if waited or (node.params_settled and chk.settled and chk.sensor_present is not None):
                 self._source_ready = True
 
     def ready_to_fly(self) -> bool:
@@ -330,6 +330,10 @@ class Daemon:
         self._next_rate_check_s = now_s + RATE_CHECK_S
         rate = self.node.depth_rate_hz(now_s)
         self.depth_rate_hz = rate
+        meter = self.node.depth_meter
+        if meter is None or meter.last_t is None or now_s - meter.last_t > self.depth_timeout_s:
+            return          # the stream stopped: an outage must not lengthen the timeout that sees it
+        rate = meter.interval_rate_hz()
         floor = self.cfg["depth"]["timeout_s"]
         want = floor if not rate else max(floor, self.cfg["depth"]["timeout_periods"] / rate)
         if abs(want - self.depth_timeout_s) > 0.15 * self.depth_timeout_s:

@@ -223,9 +223,9 @@ class MavlinkNode(Transport, ActuatorSink):
             log.info("asking the autopilot: %s %s", mavlink.enums["MAV_CMD"][cmd].name, params)
         if seq.failed and not self._start_failed_reported:
             self._start_failed_reported = True
-            log.error("%s", seq.failed)
-            self.statustext(mavlink.MAV_SEVERITY_ERROR, seq.failed)
-            self.on_start_failed(seq.failed)
+            log.error("%s", seq.reason)
+            self.statustext(mavlink.MAV_SEVERITY_ERROR, seq.reason)
+            self.on_start_failed(seq.reason)
         for st in self.streams:
             if st.due(now_s) and (not self.lockstep or st.requests == 0):
                 if st.requests:

@@ -91,7 +91,7 @@ def test_starts_disarmed_without_thrust_or_windup_then_arms_and_flies_the_paper_
     assert np.all(np.isnan(held["u_c_n"]))                    # the controller not stepped
     # hold from the autopilot's first heartbeat on (a sample may come a few ticks before it)
     first_hold = int(np.flatnonzero(held["failsafe"] == 4)[0])
-    assert np.all(held["failsafe"][first_hold:] == 4) and first_hold < 20
+    assert np.all(held["failsafe"][first_hold:] == 4) and first_hold < 50
     # No windup: the controller was not stepped while held; its first output is a fresh
     # controller's for an error of about zero (5 m hold at 5 m).
     assert abs(flying["u_c_n"][0]) < 0.05

@@ -77,7 +77,7 @@ def test_a_refused_stream_request_is_not_repeated_every_few_seconds():
 
 
 def test_channel_echo_sees_another_writer_and_gives_the_channel_back_at_rest():
-    e = ChannelEcho(3, window_s=0.6, enter_n=2, release_s=5.0)
+    e = ChannelEcho(3, enter_n=3, release_s=5.0)
     t = 0.0
     for _ in range(20):                             # our values, echoed back
         e.sent(t, 1540)
@@ -87,6 +87,7 @@ def test_channel_echo_sees_another_writer_and_gives_the_channel_back_at_rest():
     # a joystick rewrites channel 3 between our overrides
     e.sent(t, 1540)
     assert e.echo(t + 0.05, 1700) is None
+    assert e.echo(t + 0.15, 1700) is None
     assert e.echo(t + 0.25, 1700) is True
     assert e.active
     t += 0.3
@@ -101,13 +102,15 @@ def test_channel_echo_sees_another_writer_and_gives_the_channel_back_at_rest():
     assert r is False and not e.active
 
 
-def test_channel_echo_accepts_the_value_still_in_force_from_before_the_window():
-    e = ChannelEcho(3, window_s=0.6)
-    e.sent(0.0, 1500)
-    e.sent(1.0, 1580)                      # sent once, then nothing new for a while (a slow loop)
-    assert e.echo(3.0, 1580) is None       # still the value in force
-    assert e.echo(3.1, 1580) is None
+def test_channel_echo_takes_a_late_echo_of_an_older_value_of_ours():
+    e = ChannelEcho(3)
+    for i, us in enumerate((1500, 1540, 1580, 1620, 1660)):
+        e.sent(i * 0.1, us)
+    assert e.echo(100.0, 1540) is None              # late, but ours: the loop or the link was slow
+    assert e.echo(100.1, 1500) is None
     assert not e.active and e.mismatches == 0
+    # and a one-off odd value does not enter it
+    assert e.echo(100.2, 1733) is None and e.echo(100.3, 1660) is None and not e.active
 
 
 def test_baro_primary_not_instance_1_refuses_scaled_pressure2():
@@ -127,7 +130,6 @@ def test_dry_barometer_is_refused_after_a_few_pairs_and_a_real_one_is_not():
     v = c.on_position(-5000, 5.0)
     assert v is not None and "dry" in v
     ok = DepthSourceCheck("SCALED_PRESSURE2", pairs=5)
-    ok.on_sys_status(mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE)
     for i in range(20):
         ok.on_pressure_depth(5.01)
         assert ok.on_position(-5000, 5.0) is None
@@ -159,9 +161,9 @@ def test_start_sequence_sets_the_mode_then_arms_and_reports_a_prearm_refusal():
     ap.update(DISARMED, SUB_MODES["MANUAL"], 3)
     cmd, params = seq.next_command(1.0, ap)
     assert cmd == mavlink.MAV_CMD_COMPONENT_ARM_DISARM and params == (1,)
-    seq.last_text = "PreArm: Leak detected"
     reason = seq.on_ack(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, mavlink.MAV_RESULT_FAILED)
-    assert reason and "FAILED" in reason and "PreArm: Leak detected" in reason
+    seq.last_text = "PreArm: Leak detected"          # the text may come just after the ACK
+    assert reason and seq.reason == "arming refused by the autopilot: FAILED (PreArm: Leak detected)"
     assert seq.next_command(5.0, ap) is None
 
 
@@ -213,3 +215,12 @@ def test_an_accepted_arm_ack_counts_as_armed_before_the_next_heartbeat():
     assert ap.heave_ok
     assert ap.update(ARMED, SUB_MODES["MANUAL"], 4) == []                # the heartbeat agrees: no news
     assert ap.accepted(mavlink.MAV_CMD_DO_SET_MODE, SUB_MODES["STABILIZE"]) == ["mode STABILIZE (COMMAND_ACK)"]
+
+
+def test_the_interval_rate_of_a_stopped_stream_stays_what_it_was():
+    m = RateMeter(window_s=5.0)
+    for i in range(40):
+        m.arrive(i * 0.5)
+    assert m.interval_rate_hz() == pytest.approx(2.0)
+    assert m.rate_hz(19.5 + 10.0) == 0.0             # the count over the window falls ...
+    assert m.interval_rate_hz() == pytest.approx(2.0)   # ... the intervals do not

@@ -1,6 +1,6 @@
 """The depth stream under faults: loss, bursts, delay and jitter, duplicates, reordering, a stuck reading.
 
-Each case is a real simulated vehicle and a real daemon on 127.0.0.1, at 2.5x.
+Each case is a real simulated vehicle and a real daemon on 127.0.0.1, at 2x.
 The vehicle impairs its own link ([sitl] depth_loss, depth_jitter_s,
 depth_duplicate) or its sensor (--fault), and writes a send log: every depth
 message it put on the link, with its stamp, reading and monotonic time.  From
@@ -30,7 +30,7 @@ from sim import sitl
 
 pytestmark = pytest.mark.integration
 
-SPEEDUP = 2.5                # a 40 ms wall period: fourteen processes share two cores
+SPEEDUP = 2.0                # a 50 ms wall period: fourteen processes share two cores
 SIM_S = 40.0                 # the vehicle's run; the daemon outlives it
 RATE_HZ = 10.0
 TIMEOUT_S = 1.0              # [depth] timeout_s
@@ -87,6 +87,13 @@ def runs(tmp_path_factory):
                                      "--trace", str(d / "trace.csv")], log_path=d / "bridge.log"))
             out[name] = d
         started = time.monotonic()
+        # The machine's floor, in the same run: a bare Python loop at the daemons' wall rate that
+        # only sleeps to its deadlines, beside the fourteen processes.  What it suffers is the
+        # scheduler's and the VM's, not any daemon's.
+        floor = sitl.start(["-c", "import json, sys; from bench.daemon_bench import bare_sleep_loop; "
+                                  f"print(json.dumps(bare_sleep_loop({RATE_HZ * SPEEDUP}, {SIM_S / SPEEDUP - 3.0})))"],
+                           log_path=tmp / "floor.json")
+        procs.append(floor)
         for p in procs:
             p.wait(timeout=(SIM_S + 10.0) / SPEEDUP + 60)
         for p in procs:
@@ -94,11 +101,12 @@ def runs(tmp_path_factory):
     finally:
         for p in procs:
             sitl.stop(p)
-    return {name: (d, started) for name, d in out.items()}
+    out_floor = json.loads((tmp / "floor.json").read_text())
+    return {name: (d, started, out_floor) for name, d in out.items()}
 
 
 def load(runs, name):
-    d, started = runs[name]
+    d, started, _floor = runs[name]
     sent = read_send_log(d / "sent.csv")
     tr = sitl.read_trace(d / "trace.csv")
     stats = json.loads((d / "stats.json").read_text())
@@ -175,11 +183,12 @@ def test_loop_stays_on_time(runs, name):
     assert not own, f"{len(own)} overruns of this daemon alone (of {len(mine)}); whole run: {stats['overruns']}"
     assert len(mine) <= 2, f"{len(mine)} overruns, even if shared: the machine stalled too often to judge"
     late_wall_ms = tr["lateness_s"][after] / SPEEDUP * 1e3
-    # On time, in wall milliseconds: the median within half a millisecond of the
-    # deadline and the 99th percentile within 10 ms, a quarter of the 40 ms wall
-    # period at 2.5x, with fourteen processes sharing two cores.
+    # On time, in wall milliseconds, against the floor measured beside it: the median within
+    # a millisecond of the bare loop's (a tick's own work, with fourteen processes on two cores),
+    # the 99th percentile within 12 ms of its (a quarter of the 50 ms wall period at 2x).
+    floor = runs[name][2]
     med, p99 = np.median(late_wall_ms), np.percentile(late_wall_ms, 99)
-    assert med < 0.5 and p99 < 10.0, (med, p99)
+    assert med < floor["lateness_median_ms"] + 1.0 and p99 < floor["lateness_p99_ms"] + 12.0, (med, p99, floor)
 
 
 @pytest.mark.parametrize("name", list(CASES))
