@@ -23,9 +23,8 @@ def test_half_an_hour_at_30x_no_growth_no_drift_bounded_queues(tmp_path):
     # The loop: every deadline accounted for, on exact multiples of the period, ending at the duration.
     assert r["ticks"] + r["skipped_ticks"] == r["ticks_expected"], r
     assert r["tick_times_exact"] and r["last_tick_t_s"] == pytest.approx(1800.0)
-    # 3.3 ms of wall time is a whole period at 30x: a busy CI machine costs some (up to about
-    # 2 % of the ticks seen beside the ArduSub-faithful simulator), a loop that falls behind
-    # would cost most of them.  The machine's own share is measured in make bench.
+    # 3.3 ms of wall time is a whole period at 30x: a busy CI machine costs some, a loop that
+    # falls behind would cost most of them.  The machine's own share is measured in make bench.
     assert r["overruns"] <= 0.05 * r["ticks"], r["overruns"]
     assert r["lateness_median_last_tenth_ms"] <= r["lateness_median_first_tenth_ms"] + 0.5, r
     # Memory after the warm-up (the first quarter): flat, both processes.
