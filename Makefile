@@ -23,8 +23,11 @@ demo: $(STAMP)
 scenarios: $(STAMP)
 	$(VENV)/bin/depth-sim scenario --all --out $(OUT)
 
+# The tests that judge the machine's timing run alone, after the rest has run on workers.
+TEST_WORKERS ?= 3
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(TEST_WORKERS) -m 'not timing'
+	$(PY) -m pytest -q -m timing
 
 bench: $(STAMP)
 	$(PY) bench/run.py --out $(OUT)/bench

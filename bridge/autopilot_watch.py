@@ -203,20 +203,25 @@ class ChannelEcho:
     second of overrides at 10 Hz, and more: an echo comes back late on a busy
     machine or at a speedup, so the match is by value, not by time).  The
     daemon's thrust moves in 40 us steps; a joystick's values are not those.
-    ``enter_n`` mismatching echoes in a row make it active; while active (the
-    daemon leaves the channel alone) it clears once the echo has rested at
-    neutral for ``release_s``.
+    ``enter_n`` mismatching echoes among the last ``window`` make it active:
+    not "in a row", since the two writers interleave and an echo of ours
+    between the joystick's would otherwise reset the count for ever.  While
+    active (the daemon leaves the channel alone) it clears once the echo has
+    rested at neutral for ``release_s``.
     """
 
-    def __init__(self, channel: int, *, keep: int = 30, enter_n: int = 3, release_s: float = 5.0,
-                 neutral_us: int = 1500):
+    def __init__(self, channel: int, *, keep: int = 30, enter_n: int = 3, window: int = 8,
+                 release_s: float = 5.0, neutral_us: int = 1500):
+        if not 1 <= enter_n <= window:
+            raise ValueError(f"enter_n {enter_n} must be in 1..window ({window})")
         self.channel = channel
         self.enter_n = enter_n
+        self.window = window
+        self._recent = 0               # the last `window` echoes, one bit each: 1 = not ours
         self.release_s = release_s
         self.neutral_us = neutral_us
         self._us = array("l", bytes(array("l").itemsize * keep))
         self._n = 0
-        self._run = 0
         self.active = False
         self._neutral_since: float | None = None
         self.last_echo_us: int | None = None
@@ -229,7 +234,7 @@ class ChannelEcho:
     def forget(self) -> None:
         """Nothing of ours is in force any more (the daemon left the channel alone)."""
         self._n = 0
-        self._run = 0
+        self._recent = 0
 
     def _matches(self, us: int) -> bool:
         n = min(self._n, len(self._us))
@@ -248,19 +253,20 @@ class ChannelEcho:
                 if t_s - self._neutral_since >= self.release_s:
                     self.active = False
                     self._neutral_since = None
-                    self._run = 0
+                    self._recent = 0
                     return False
             else:
                 self._neutral_since = None
             return None
         if self._n < 2:
             return None                # nothing of ours in force yet
+        mask = (1 << self.window) - 1
         if self._matches(us):
-            self._run = 0
+            self._recent = (self._recent << 1) & mask
             return None
         self.mismatches += 1
-        self._run += 1
-        if self._run >= self.enter_n:
+        self._recent = ((self._recent << 1) | 1) & mask
+        if self._recent.bit_count() >= self.enter_n:
             self.active = True
             self._neutral_since = None
             return True

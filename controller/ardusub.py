@@ -171,6 +171,7 @@ class ArduSubDepthController:
         self._load(params)                     # raises before anything changes
         new = self._est_new
         new.z, new.w, new.a, new.started = est.z, est.w, est.a, est.started
+        new.ticks_since_sample = est.ticks_since_sample
         self._est = new
         self._ia = max(-self._acc_imax, min(self._acc_imax, self._ia))
         self._iv = max(-self._vel_imax, min(self._vel_imax, self._iv))
@@ -178,12 +179,13 @@ class ArduSubDepthController:
     # -- the hot path ---------------------------------------------------------------
     preview_s = 0.0          # ArduSub's depth hold does not look ahead
 
-    def step(self, depth_setpoint_m: float, depth_m: float, setpoint_ahead_m: float | None = None) -> ControlOutput:
+    def step(self, depth_setpoint_m: float, depth_m: float, setpoint_ahead_m: float | None = None,
+             fresh: bool = True) -> ControlOutput:
         e = depth_setpoint_m - depth_m
         if e - e != 0.0:
             return ControlOutput(e, 0.0, 0.0, 0.0, 0, 0, True)
         est = self._est
-        est.update(depth_m)
+        est.update(depth_m, fresh)
         dt = self._dt
         # position (AC_P_1D + sqrt controller), cm, z up: error = target alt - alt = z - z_d
         pos_err = 100.0 * (est.z - depth_setpoint_m)

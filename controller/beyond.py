@@ -200,6 +200,7 @@ class AugmentedController(ComplementaryController):
         self._est = DepthKalman(p.rate_hz, p.estimator_noise_m, p.estimator_jerk_m_s3)
         if est is not None:
             self._est.z, self._est.w, self._est.a, self._est.started = est.z, est.w, est.a, est.started
+            self._est.ticks_since_sample = est.ticks_since_sample
         mkf = getattr(self, "_mkf", None)
         self._mkf = None
         self._lag = int(round(p.depth_delay_s * p.rate_hz))
@@ -385,7 +386,8 @@ class AugmentedController(ComplementaryController):
             self._slp = _dc_states(self._lp, uc)
 
     # -- the hot path -------------------------------------------------------------
-    def step(self, depth_setpoint_m: float, depth_m: float, setpoint_ahead_m: float | None = None) -> ControlOutput:
+    def step(self, depth_setpoint_m: float, depth_m: float, setpoint_ahead_m: float | None = None,
+             fresh: bool = True) -> ControlOutput:
         e = depth_setpoint_m - depth_m
         if e - e != 0.0:
             return ControlOutput(e, 0.0, 0.0, 0.0, 0, 0, True)
@@ -393,7 +395,8 @@ class AugmentedController(ComplementaryController):
         mkf = self._mkf
         lag = self._lag
         if mkf is not None:
-            depth_m = mkf.correct(depth_m)           # the loop runs on the model-filtered depth
+            # the loop runs on the model-filtered depth; a held sample is not folded in twice
+            depth_m = mkf.correct(depth_m) if fresh or not mkf.started else mkf.z
             if lag:
                 # the sample measured the vehicle lag ticks ago: bring it to now
                 depth_m, w_now = mkf.ahead(self._past)
@@ -425,8 +428,8 @@ class AugmentedController(ComplementaryController):
             self._r1, self._r2 = r1n, r2n
         else:
             dr = 0.0
-        if mkf is None and (self._damp != 0.0 or self._match):
-            self._est.update(z_raw)                  # kept warm while D may be scheduled on later
+        if mkf is None and (self._damp != 0.0 or self._match or self._adapt):
+            self._est.update(z_raw, fresh)           # kept warm while D may be scheduled on later
         if self._damp != 0.0:
             uff += self._damp * (dr - (self._est.w if mkf is None else w_now))
         self._u_ff = uff
@@ -473,9 +476,11 @@ class AugmentedController(ComplementaryController):
                 del past[0]
                 past.append(applied)
                 applied = then
+            # the identifier wants this tick's depth: a held sample is the estimate's
+            z_id = z_raw if fresh else (self._est.z if mkf is None else mkf.z)
             if mkf is not None:
                 mkf.predict(applied)
-            if self._adapt and self._idf.update(z_raw, applied):
+            if self._adapt and self._idf.update(z_id, applied):
                 self._adapt_reference()
         self._last_e = e
         self._last_uc = uc

@@ -171,11 +171,16 @@ class ComplementaryController:
         return states
 
     # -- the hot path ---------------------------------------------------------
-    def step(self, depth_setpoint_m: float, depth_m: float, setpoint_ahead_m: float | None = None) -> ControlOutput:
+    def step(self, depth_setpoint_m: float, depth_m: float, setpoint_ahead_m: float | None = None,
+             fresh: bool = True) -> ControlOutput:
         """One tick: the setpoint and the measured depth (m, down) -> forces and commands.
 
         ``setpoint_ahead_m``, the planned setpoint preview_s seconds ahead, is
-        used only by a controller that looks ahead (preview_s > 0).
+        used only by a controller that looks ahead (preview_s > 0).  ``fresh``
+        False says depth_m is the sample of an earlier tick, held because the
+        depth message comes slower than the loop runs: a controller with an
+        estimator then predicts instead of folding the same sample in again.
+        The paper's PI has no estimator; it acts on the held sample.
         """
         e = depth_setpoint_m - depth_m
         if e - e != 0.0:

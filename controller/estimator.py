@@ -113,17 +113,43 @@ def _dare_doubling(F, Q, r: float, max_doublings: int = 100) -> list[list[float]
 
 
 class DepthKalman:
-    """z, w, a (SI, down positive) from depth samples; fixed gains, a few multiply-adds per tick."""
+    """z, w, a (SI, down positive) from depth samples; fixed gains, a few multiply-adds per tick.
+
+    One ``update`` per tick.  When the depth message comes slower than the
+    loop runs, most ticks carry no new sample (``fresh`` False): they only
+    predict, and the sample that does come is folded in with the steady-state
+    gain for the period it really came after (n ticks: the gain of the same
+    model sampled at rate_hz / n, exact since n steps of F are F over n T).
+    Correcting every tick with the every-tick gain instead would fold one
+    sample in n times, and predicting with it between samples can diverge.
+    The gains for each n seen are computed once and kept (``MAX_TICKS`` at most).
+    """
+
+    MAX_TICKS = 100            # a sample after more ticks than this takes this many's gain
 
     def __init__(self, rate_hz: float, noise_m: float, jerk: float):
-        (self.T, self.T2), (self.kz, self.kw, self.ka) = kalman_gains(rate_hz, noise_m, jerk)
+        self.rate_hz, self.noise_m, self.jerk = rate_hz, noise_m, jerk
+        (self.T, self.T2), gains = kalman_gains(rate_hz, noise_m, jerk)
+        self.kz, self.kw, self.ka = gains
+        self._gains = {1: gains}
         self.reset()
 
     def reset(self) -> None:
         self.z = self.w = self.a = 0.0
         self.started = False
+        self.ticks_since_sample = 0
 
-    def update(self, z_meas: float) -> None:
+    def gains(self, n: int) -> tuple[float, float, float]:
+        """The gain for a sample that comes n ticks after the last."""
+        n = min(max(n, 1), self.MAX_TICKS)
+        g = self._gains.get(n)
+        if g is None:
+            g = self._gains[n] = kalman_gains(self.rate_hz / n, self.noise_m, self.jerk)[1]
+        return g
+
+    def update(self, z_meas: float, fresh: bool = True) -> None:
+        """One tick.  ``fresh`` False: z_meas is the sample already folded in on an earlier
+        tick (the depth message comes slower than the loop runs), so the tick only predicts."""
         if not self.started:
             self.z, self.w, self.a = z_meas, 0.0, 0.0
             self.started = True
@@ -131,10 +157,17 @@ class DepthKalman:
         a = self.a
         w = self.w + self.T * a
         z = self.z + self.T * self.w + self.T2 * a
+        n = self.ticks_since_sample + 1
+        if not fresh:
+            self.z, self.w = z, w
+            self.ticks_since_sample = n
+            return
+        kz, kw, ka = (self.kz, self.kw, self.ka) if n == 1 else self.gains(n)
+        self.ticks_since_sample = 0
         r = z_meas - z
-        self.z = z + self.kz * r
-        self.w = w + self.kw * r
-        self.a = a + self.ka * r
+        self.z = z + kz * r
+        self.w = w + kw * r
+        self.a = a + ka * r
 
 
 class ModelKalman:
@@ -171,8 +204,9 @@ class ModelKalman:
     diagonal variance adds a positive semi-definite matrix, so P stays a
     covariance.  nis_max = 0 turns it off.
 
-    Per tick: correct(y) with the measurement, then predict(u) with the
-    force applied over the coming tick; plain floats, about 50 multiply-adds.
+    Per tick: correct(y) with the measurement (skipped on a tick with no new
+    sample), then predict(u) with the force applied over the coming tick;
+    plain floats, about 50 multiply-adds.
     """
 
     def __init__(self, rate_hz: float, mass_kg: float, damping_n_s_m: float, noise_m: float,

@@ -224,3 +224,17 @@ def test_the_interval_rate_of_a_stopped_stream_stays_what_it_was():
     assert m.interval_rate_hz() == pytest.approx(2.0)
     assert m.rate_hz(19.5 + 10.0) == 0.0             # the count over the window falls ...
     assert m.interval_rate_hz() == pytest.approx(2.0)   # ... the intervals do not
+
+
+def test_channel_echo_sees_a_joystick_interleaved_with_our_overrides():
+    # A joystick at 20 Hz and the daemon at 10 Hz: the echo alternates between
+    # its value and ours, so mismatches never come three in a row.
+    e = ChannelEcho(3, enter_n=3, window=8)
+    t, entered = 0.0, False
+    for i in range(12):
+        e.sent(t, 1380)
+        t += 0.05
+        entered = entered or e.echo(t, 1620 if i % 2 else 1380) is True
+        if entered:
+            break
+    assert entered and e.active and e.mismatches == 3

@@ -131,7 +131,7 @@ def test_many_clients_join_while_frames_flow(hub, buses):
         assert errors == [] and len(joined) == 32
         # The newcomers receive, while the frames still flow (the last one joined
         # only just now: stopping the flood first could leave it fewer than ten).
-        got = len(recv_all(joined[-1], 10))
+        got = len(recv_all(joined[-1], 10, timeout_s=10.0))
     finally:
         stop.set()
         th.join(2)

@@ -100,6 +100,7 @@ def _rms(tr, t0, t1):
     return float(np.sqrt(np.mean(e ** 2)))
 
 
+@pytest.mark.timing
 def test_paper_neutral_over_can_matches_the_offline_figures(tmp_path):
     """Over the CAN hub at speedup 30, against the offline run of the same scenario.
 

@@ -28,7 +28,7 @@ import pytest
 
 from sim import sitl
 
-pytestmark = pytest.mark.integration
+pytestmark = [pytest.mark.integration, pytest.mark.timing]
 
 SPEEDUP = 2.0                # a 50 ms wall period: fourteen processes share two cores
 SIM_S = 40.0                 # the vehicle's run; the daemon outlives it

@@ -10,7 +10,7 @@ import pytest
 
 from bench.fleet import _listening, run_fleet
 
-pytestmark = pytest.mark.integration
+pytestmark = [pytest.mark.integration, pytest.mark.timing]
 
 
 def test_three_vehicles_at_10_hz_no_overrun_no_telemetry_lost(tmp_path):

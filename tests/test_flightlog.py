@@ -21,7 +21,11 @@ def test_flight_log_survives_sigkill_and_tlog_reads_with_mavlogdump(procs, tmp_p
     logdir = tmp_path / "flight"
     cfg = bridge_cfg(tmp_path, port, setpoint={"source": "fixed", "depth_m": 4.0})
     b = procs.bridge(cfg, "--speedup", "5", "--log-dir", str(logdir))
-    time.sleep(4.0)                            # about 20 s of mission
+
+    def ticks_logged():
+        files = list(logdir.glob("flight-*.jsonl"))
+        return files and files[0].read_text().count('"type":"tick"') >= 150
+    assert sitl.wait_for(ticks_logged, 60, 0.1), procs.log("bridge")   # 15 s of mission, flushed
     killed_at = time.time()
     b.send_signal(signal.SIGKILL)
     b.wait(5)

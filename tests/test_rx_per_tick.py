@@ -132,6 +132,7 @@ def main_thread_wakeups(pid: int) -> int:
 
 @linux_only
 @pytest.mark.integration
+@pytest.mark.timing
 def test_the_loop_wakes_once_per_tick_not_per_datagram(tmp_path):
     """At 10 Hz against a 20 Hz sensor (about 60 datagrams a second), counted over 4 s."""
     rate_hz, window_s = 10.0, 4.0

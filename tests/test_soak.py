@@ -15,7 +15,7 @@ import pytest
 
 from bench.soak import run_soak
 
-pytestmark = pytest.mark.integration
+pytestmark = [pytest.mark.integration, pytest.mark.timing]
 
 
 def test_half_an_hour_at_30x_no_growth_no_drift_bounded_queues(tmp_path):

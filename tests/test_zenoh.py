@@ -27,6 +27,7 @@ def _wait_exit(p, timeout_s):
         return None
 
 
+@pytest.mark.timing
 def test_telemetry_at_50_hz_nothing_lost_documented_fields_and_status(procs, tmp_path, zs):
     """10 s at 50 Hz through a router: every record arrives, in order, with the documented fields."""
     zport, uport = sitl.free_tcp_port(), sitl.free_udp_port()

@@ -151,7 +151,7 @@ def _check(r: dict) -> None:
     assert r["ticks"] >= 0.95 * r["seconds"] * RATE_HZ, r
 
 
-pytestmark = pytest.mark.integration
+pytestmark = [pytest.mark.integration, pytest.mark.timing]
 
 
 def test_no_router_at_all_changes_nothing(tmp_path):
