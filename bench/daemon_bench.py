@@ -79,6 +79,7 @@ def bench_tick(opts) -> dict:
         gc.enable()
         sink.close()
         bare_conn.close()
+        d.close()
     med_t, med_b = statistics.median(tt), statistics.median(tb)
     rows = [
         ("daemon tick median", round(med_t, 2), "us", f"{n_batches} batches of {per} ticks, MAVLink out"),

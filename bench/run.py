@@ -38,6 +38,7 @@ from bench.latency import bench_latency  # noqa: E402
 from bench.soak import bench_soak  # noqa: E402
 from bench.before_after import bench_before_after  # noqa: E402
 from bench.fleet import bench_fleet  # noqa: E402
+from bench.flood import bench_flood  # noqa: E402
 
 
 def _percentile(xs: list[float], q: float) -> float:
@@ -239,6 +240,7 @@ BENCHMARKS: dict[str, Callable[[argparse.Namespace], dict]] = {
     "soak": bench_soak,
     "before-after": bench_before_after,
     "fleet": bench_fleet,
+    "flood": bench_flood,
 }
 
 

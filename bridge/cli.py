@@ -3,14 +3,17 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import os
 import sys
 
-from .config import ConfigError
+from .config import ConfigError, OptionError
+from .instance_lock import AlreadyRunning
 from .mavlink_link import EndpointError
 
 EXIT_CONFIG = 2
 EXIT_ENDPOINT = 3
+EXIT_ALREADY_RUNNING = 4   # another daemon holds this vehicle's lock
 
 
 def _setup_logging(verbose: bool) -> None:
@@ -18,28 +21,30 @@ def _setup_logging(verbose: bool) -> None:
                         format="%(asctime)s %(levelname)-7s %(message)s", datefmt="%H:%M:%S")
 
 
-def cmd_run(args) -> int:
-    from .daemon import Daemon
-    from .daemon_config import DaemonConfig
+def checked_config(args):
+    """The config of a run with these options, checked as far as it can be without opening a socket.
+
+    The one path `check` and `run` share: the file (DaemonConfig), then what
+    the run needs beside it (daemon_config.check_run: the flight log
+    directory, the trace and stats files, the signing key, the endpoints).
+    A config one of them refuses, the other refuses with the same message.
+    """
+    from .daemon_config import DaemonConfig, check_run
     cfg = DaemonConfig(args.config)
-    if args.speedup <= 0:
-        raise ConfigError(f"--speedup {args.speedup}: must be positive")
-    if args.lockstep and cfg["depth"]["source"] == "CAN":
-        raise ConfigError(f"{args.config}: --lockstep needs the depth on MAVLink (CAN depth frames carry no "
-                          f"sample time); run free (--speedup) over CAN")
+    check_run(cfg, lockstep=args.lockstep, log_dir=args.log_dir, trace_path=args.trace, stats_path=args.stats)
+    return cfg
+
+
+def cmd_run(args) -> int:
+    cfg = checked_config(args)
+    from .daemon import Daemon
     d = Daemon(cfg, speedup=args.speedup, lockstep=args.lockstep, duration_s=args.duration,
                trace_path=args.trace, log_dir=args.log_dir, stats_path=args.stats)
     return d.run()
 
 
 def cmd_check(args) -> int:
-    from .daemon_config import DaemonConfig
-    from .mavlink_link import check_endpoint
-    cfg = DaemonConfig(args.config)
-    if cfg["mavlink"]["endpoint"]:
-        check_endpoint(cfg["mavlink"]["endpoint"])
-    if cfg["mavlink"]["gcs_endpoint"]:
-        check_endpoint(cfg["mavlink"]["gcs_endpoint"])
+    cfg = checked_config(args)
     if cfg.can_map is not None:                 # the CAN bus: opened (handshake included) and closed again
         from .can_db import bus_config, open_bus
         open_bus(bus_config(cfg["can"]), cfg["can"]["open_timeout_s"]).shutdown()
@@ -48,23 +53,41 @@ def cmd_check(args) -> int:
     return 0
 
 
+def positive_number(what: str):
+    """An argparse type: a finite number > 0; a refusal names the value and the allowed range."""
+    def parse(text: str) -> float:
+        try:
+            x = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number; allowed: a finite number > 0 "
+                                             f"({what})") from None
+        if not (math.isfinite(x) and x > 0):
+            raise argparse.ArgumentTypeError(f"{text} is out of range; allowed: a finite number > 0 ({what})")
+        return x
+    return parse
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="depth-bridge", description=__doc__)
     sub = ap.add_subparsers(dest="cmd", required=True)
-    r = sub.add_parser("run", help="run the daemon")
-    r.add_argument("--config", required=True, help="daemon TOML file (see config/bridge.toml)")
-    r.add_argument("--speedup", type=float, default=1.0, help="run mission time N times faster (SITL only)")
-    r.add_argument("--lockstep", action="store_true",
-                   help="tick on each new depth sample: deterministic SITL runs")
-    r.add_argument("--duration", type=float, default=None, help="stop after this much mission time (s)")
-    r.add_argument("--trace", help="write one CSV row per tick to this file")
-    r.add_argument("--log-dir", help="flight log directory (overrides [log] dir)")
-    r.add_argument("--stats", help="write the loop's statistics (timing, counters) as JSON here at exit")
-    r.add_argument("--verbose", "-v", action="store_true")
+    # `check` takes the options of `run`, so `depth-bridge check <run's options>` checks what
+    # that run would (its log directory, trace and stats files), as far as it can without flying.
+    opts = argparse.ArgumentParser(add_help=False)
+    opts.add_argument("--config", required=True, help="daemon TOML file (see config/bridge.toml)")
+    opts.add_argument("--speedup", type=positive_number("mission time runs N times faster"), default=1.0,
+                      help="run mission time N times faster (SITL only)")
+    opts.add_argument("--lockstep", action="store_true",
+                      help="tick on each new depth sample: deterministic SITL runs")
+    opts.add_argument("--duration", type=positive_number("seconds of mission time"), default=None,
+                      help="stop after this much mission time (s)")
+    opts.add_argument("--trace", help="write one CSV row per tick to this file")
+    opts.add_argument("--log-dir", help="flight log directory (overrides [log] dir)")
+    opts.add_argument("--stats", help="write the loop's statistics (timing, counters) as JSON here at exit")
+    opts.add_argument("--verbose", "-v", action="store_true")
+    r = sub.add_parser("run", parents=[opts], help="run the daemon")
     r.set_defaults(func=cmd_run)
-    c = sub.add_parser("check", help="check a config file and its endpoints, then exit")
-    c.add_argument("--config", required=True)
-    c.add_argument("--verbose", "-v", action="store_true")
+    c = sub.add_parser("check", parents=[opts],
+                       help="check a config file, its endpoints and what a run with these options writes, then exit")
     c.set_defaults(func=cmd_check)
     return ap
 
@@ -74,12 +97,18 @@ def main(argv=None) -> int:
     _setup_logging(args.verbose)
     try:
         return args.func(args)
+    except OptionError as e:
+        print(f"depth-bridge: bad option: {e}", file=sys.stderr)
+        return EXIT_CONFIG
     except ConfigError as e:
         print(f"depth-bridge: bad config: {e}", file=sys.stderr)
         return EXIT_CONFIG
     except EndpointError as e:
         print(f"depth-bridge: {e}", file=sys.stderr)
         return EXIT_ENDPOINT
+    except AlreadyRunning as e:
+        print(f"depth-bridge: {e}; refusing to start a second one", file=sys.stderr)
+        return EXIT_ALREADY_RUNNING
     except KeyboardInterrupt:
         return 0
 

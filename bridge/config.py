@@ -7,6 +7,8 @@ this module, so one vehicle file means the same thing to both.
 from __future__ import annotations
 
 import math
+import os
+import stat
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -141,21 +143,75 @@ def validate(data: dict, schema: Iterable[Section], source: str) -> dict[str, di
     return out
 
 
-def load_toml(path: str | Path) -> dict:
+MAX_CONFIG_BYTES = 1 << 20      # a config (TOML, profile CSV) larger than this is refused, not read
+
+
+class OptionError(ConfigError):
+    """A bad command-line option (named with its value): refused like a bad config, exit 2."""
+
+
+def file_kind(mode: int) -> str:
+    """What a stat mode is, in words: for a refusal that says why a path is not usable."""
+    for test, name in ((stat.S_ISREG, "regular file"), (stat.S_ISDIR, "directory"),
+                       (stat.S_ISCHR, "character device"), (stat.S_ISBLK, "block device"),
+                       (stat.S_ISFIFO, "FIFO (named pipe)"), (stat.S_ISSOCK, "socket"), (stat.S_ISLNK, "symlink")):
+        if test(mode):
+            return name
+    return "special file"
+
+
+def read_regular_file(path: str | Path, what: str, max_bytes: int = MAX_CONFIG_BYTES) -> bytes:
+    """The bytes of a regular file of at most max_bytes, or ConfigError("<path>: ...") saying why not.
+
+    A device (/dev/zero: endless) or a FIFO (blocks until a writer comes) is
+    refused from os.stat before it is opened; the open is non-blocking and
+    checked again with fstat, so a FIFO put in its place between the two does
+    not hang the program either, and at most max_bytes + 1 bytes are read.
+    """
     p = Path(path)
     try:
-        with p.open("rb") as f:
-            return tomllib.load(f)
+        st = os.stat(p)
+    except (FileNotFoundError, NotADirectoryError):
+        raise ConfigError(f"{p}: no such {what}") from None
+    except OSError as e:
+        raise ConfigError(f"{p}: cannot read the {what}: {e.strerror or e}") from None
+
+    def check(st) -> None:
+        if stat.S_ISDIR(st.st_mode):
+            raise ConfigError(f"{p}: is a directory, not a {what}")
+        if not stat.S_ISREG(st.st_mode):
+            raise ConfigError(f"{p}: is a {file_kind(st.st_mode)}, not a regular file; the {what} must be "
+                              f"a regular file")
+        if st.st_size > max_bytes:
+            raise ConfigError(f"{p}: is {st.st_size} bytes; allowed: a {what} of at most {max_bytes} bytes")
+
+    check(st)
+    try:
+        fd = os.open(p, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
     except FileNotFoundError:
-        raise ConfigError(f"{p}: no such config file") from None
-    except IsADirectoryError:
-        raise ConfigError(f"{p}: is a directory, not a config file") from None
+        raise ConfigError(f"{p}: no such {what}") from None
+    except OSError as e:                 # unreadable: permissions, ...
+        raise ConfigError(f"{p}: cannot read the {what}: {e.strerror or e}") from None
+    with os.fdopen(fd, "rb") as f:
+        check(os.fstat(f.fileno()))
+        try:
+            data = f.read(max_bytes + 1)
+        except OSError as e:
+            raise ConfigError(f"{p}: cannot read the {what}: {e.strerror or e}") from None
+    if len(data) > max_bytes:            # it grew after the stat
+        raise ConfigError(f"{p}: is over {max_bytes} bytes; allowed: a {what} of at most {max_bytes} bytes")
+    return data
+
+
+def load_toml(path: str | Path) -> dict:
+    p = Path(path)
+    data = read_regular_file(p, "config file")
+    try:
+        return tomllib.loads(data.decode("utf-8"))
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{p}: not valid TOML: {e}") from None
-    except UnicodeDecodeError as e:      # tomllib decodes the bytes itself and lets this through
+    except UnicodeDecodeError as e:
         raise ConfigError(f"{p}: not valid TOML: not UTF-8 text ({e.reason} at byte {e.start})") from None
-    except OSError as e:                 # unreadable: permissions, a device, ...
-        raise ConfigError(f"{p}: cannot read the config file: {e.strerror or e}") from None
 
 
 def load(path: str | Path, schema: Iterable[Section]) -> dict[str, dict[str, Any]]:

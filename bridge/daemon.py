@@ -27,10 +27,12 @@ from .clock import Clock
 from .config import ConfigError, controller_params
 from .daemon_config import DaemonConfig
 from .depth import DepthValidator
+from .instance_lock import InstanceLock, vehicle_key
 from .failsafe import FAILSAFE_CODES, HOLD, Failsafes
 from .mavlink_link import mavlink
 from .mavlink_node import MavlinkNode
 from .params import BY_NAME, PARAMS, from_wire, to_wire
+from .ratelog import RateGate
 from .setpoint import Setpoint
 from .transports import TickRecord, Transport
 
@@ -57,6 +59,7 @@ LOCKSTEP_READY_S = 10.0    # lockstep waits at most this long (wall) for the veh
 EXIT_REFUSED = 2           # the configured depth source was refused at start (as a bad config)
 GIL_SWITCH_S = 0.0005
 DEFER_MAX_S = 0.1          # input read at each tick is still read this often between slow ticks
+SETPOINT_EVENT_S = 1.0     # setpoint changes and refusals: at most one log line and event a second each
 
 
 class Window:
@@ -104,6 +107,16 @@ class Daemon:
     def __init__(self, cfg: DaemonConfig, *, speedup: float = 1.0, lockstep: bool = False,
                  duration_s: float | None = None, trace_path: str | None = None, log_dir: str | None = None,
                  stats_path: str | None = None):
+        # One daemon per vehicle: the lock first, before any socket is opened.
+        self._instance = InstanceLock(vehicle_key(cfg))
+        self._instance.acquire()
+        try:
+            self._build(cfg, speedup, lockstep, duration_s, trace_path, log_dir, stats_path)
+        except BaseException:
+            self._instance.release()
+            raise
+
+    def _build(self, cfg, speedup, lockstep, duration_s, trace_path, log_dir, stats_path) -> None:
         self.cfg = cfg
         self.stats_path = stats_path
         self.clock = Clock(speedup)
@@ -138,6 +151,7 @@ class Daemon:
         if log_dir:
             from .flightlog import FlightLog
             self.flightlog = FlightLog(log_dir, cfg["log"]["max_bytes"], cfg["log"]["flush_s"])
+            self.flightlog.on_report = self._report_log_write
             self.transports.append(self.flightlog)
             if self.node is not None:
                 self.node.set_frame_sink(self.flightlog.frame)
@@ -169,6 +183,9 @@ class Daemon:
         # Holding is not resetting: while not in control the controller is frozen, and
         # it resumes from where it was unless the hold was long or the vehicle surfaced.
         self.held_since_s: float | None = None
+        self._stepped_sample_n = -1             # validator.accepted when the controller last stepped
+        self.setpoints_accepted = self.setpoints_refused = 0
+        self._input_gate = RateGate(SETPOINT_EVENT_S)  # setpoint logs and events an outsider can drive
         self._held_surface = False
         self.controller_resets = 0
         self.resumes = 0
@@ -181,9 +198,14 @@ class Daemon:
         self.depth_rate_hz: float | None = None
         self._tick_listeners = [t for t in self.transports if type(t).on_tick is not Transport.on_tick]
         self._servicers = [t for t in self.transports if type(t).service is not Transport.service]
-        self._trace = open(trace_path, "w") if trace_path else None
-        if self._trace:
-            self._trace.write(",".join(TRACE_COLUMNS) + "\n")
+        self._trace = None
+        if trace_path:
+            # Written by its own thread: a disk error never reaches the loop (see trace.py).
+            from .trace import TraceWriter
+            self._trace = TraceWriter(trace_path, ",".join(TRACE_COLUMNS) + "\n")
+            self._trace.on_report = self._report_log_write
+            self.transports.append(self._trace)      # started, serviced (its reports), counted, closed
+            self._servicers.append(self._trace)
 
     # -- parameters ---------------------------------------------------------------
     def param_list(self):
@@ -215,6 +237,8 @@ class Daemon:
             self.ctrl.retune(controller_params(self.cfg.raw))      # bumpless; raises if unsound
         elif section == "failsafe" or section == "depth":
             f, d = self.cfg["failsafe"], self.cfg["depth"]
+            if self.cfg["setpoint"]["max_m"] > f["max_depth_m"]:
+                raise ValueError("FS_MAX_DEPTH shallower than SP_MAX")
             self.failsafes.reconfigure(replace(self.failsafes.cfg, max_depth_m=f["max_depth_m"],
                                                heartbeat_timeout_s=f["heartbeat_timeout_s"],
                                                depth_timeout_s=d["timeout_s"]))
@@ -225,28 +249,48 @@ class Daemon:
             sp = self.cfg["setpoint"]
             if sp["min_m"] > sp["max_m"]:
                 raise ValueError("SP_MIN above SP_MAX")
+            if sp["max_m"] > self.cfg["failsafe"]["max_depth_m"]:
+                raise ValueError("SP_MAX deeper than FS_MAX_DEPTH")
             self.setpoint.min_m, self.setpoint.max_m = sp["min_m"], sp["max_m"]
             if self.setpoint.source in ("fixed", "mavlink"):
                 self.setpoint.external_m = self.setpoint.clamp(sp["depth_m"])
 
     def external_setpoint(self, depth_m: float, origin: str = "mavlink") -> tuple[bool, float, str]:
-        """A setpoint from a bus: taken only from the source the config names, clamped to its limits.
+        """A setpoint from a bus: taken only from the source the config names, and only inside
+        [setpoint] min_m..max_m: anything else is refused, the same on every bus, never clamped.
 
         Call it from the loop thread (a transport with its own threads queues
         the command and applies it in ``service``).  Returns (accepted, depth
-        in force, reason)."""
-        if self.setpoint.source != origin:
-            reason = f"setpoint from {origin} ignored: [setpoint] source is {self.setpoint.source}"
-            log.warning("%s (%.2f m)", reason, depth_m)
-            self.event("setpoint_refused", reason, "warning")
-            return False, self.last_setpoint_m, reason
+        in force, reason).  A flood costs a comparison per message: the log and
+        the events say at most one of each kind a second (SETPOINT_EVENT_S),
+        with a count of the ones held back."""
+        sp = self.setpoint
+        if sp.source != origin:
+            return self._refuse_setpoint(depth_m, origin,
+                                         f"setpoint from {origin} ignored: [setpoint] source is {sp.source}")
         if not math.isfinite(depth_m):
-            return False, self.last_setpoint_m, f"setpoint {depth_m} is not a finite depth"
-        z, clamped = self.setpoint.set_external(depth_m)
-        note = f" (clamped from {depth_m:.2f} to [{self.setpoint.min_m:g}, {self.setpoint.max_m:g}])" if clamped else ""
-        log.info("setpoint from %s: %.2f m%s", origin, z, note)
-        self.event("setpoint", f"setpoint {z:.2f} m from {origin}{note}")
-        return True, z, "clamped" if clamped else "ok"
+            return self._refuse_setpoint(depth_m, origin, f"setpoint {depth_m} is not a finite depth")
+        if not sp.min_m <= depth_m <= sp.max_m:
+            return self._refuse_setpoint(depth_m, origin,
+                                         f"setpoint {depth_m:g} m from {origin} refused: outside [setpoint] "
+                                         f"min_m..max_m = {sp.min_m:g}..{sp.max_m:g} m")
+        z, _ = sp.set_external(depth_m)
+        self.setpoints_accepted += 1
+        ok, held, _ = self._input_gate.allow("setpoint")
+        if ok:
+            more = f" ({held} more changes in between)" if held else ""
+            log.info("setpoint from %s: %.2f m%s", origin, z, more)
+            self.event("setpoint", f"setpoint {z:.2f} m from {origin}{more}")
+        return True, z, "ok"
+
+    def _refuse_setpoint(self, depth_m: float, origin: str, reason: str) -> tuple[bool, float, str]:
+        self.setpoints_refused += 1
+        ok, held, _ = self._input_gate.allow("setpoint_refused")
+        if ok:
+            more = f" ({held} more refused in between)" if held else ""
+            log.warning("%s%s", reason, more)
+            self.event("setpoint_refused", reason + more, "warning")
+        return False, self.last_setpoint_m, reason
 
     def event(self, kind: str, text: str, severity: str = "info") -> None:
         for t in self.transports:
@@ -254,6 +298,11 @@ class Daemon:
                 t.on_event(kind, text, severity)
             except Exception as e:        # a sink's failure is logged, never raised into the loop
                 log.error("%s: event not delivered: %r", t.name, e)
+
+    def _report_log_write(self, kind: str, text: str, severity: str) -> None:
+        """A log's write failure or its end (flight log, trace), once each: an event (and so a
+        STATUSTEXT: MavlinkNode.on_event sends one for these kinds)."""
+        self.event(kind, text, severity)
 
     # -- the autopilot's own state ------------------------------------------------------
     def _on_vehicle_change(self, text: str) -> None:
@@ -564,7 +613,11 @@ class Daemon:
                 self._resume(t_s)
             lead = self.ctrl.preview_s         # a controller that looks ahead along a planned setpoint
             ahead = self.setpoint.ahead(t_mission, lead) if lead else None
-            out = self.ctrl.step(zd, sample.depth_m, ahead)
+            # A sample already stepped on (the depth message is slower than the loop): the
+            # controller is told, so an estimator predicts rather than folding it in twice.
+            n = self.validator.accepted
+            out = self.ctrl.step(zd, sample.depth_m, ahead, n != self._stepped_sample_n)
+            self._stepped_sample_n = n
             ballast, pwm = out.ballast_cmd, out.pwm_cmd
             if trim:
                 pwm = 0
@@ -654,6 +707,7 @@ class Daemon:
             "samples_rejected": dict(self.validator.rejected),
             "failsafe_entries": dict(self.failsafes.entries),
             "controller_resets": self.controller_resets, "bumpless_resumes": self.resumes,
+            "setpoints_accepted": self.setpoints_accepted, "setpoints_refused": self.setpoints_refused,
             "autopilot": self.autopilot_status(),
             "transports": {t.name: t.counters() for t in self.transports},
         }
@@ -692,6 +746,16 @@ class Daemon:
                  f"{sample.depth_m:.2f} m" if sample else "none", self.last_setpoint_m,
                  b, p, s["samples_accepted"], rej, self.failsafes.action() or "none", veh)
 
+    def close(self) -> None:
+        """Close the transports and drop the instance lock, sending nothing (alone: a daemon
+        built but never run; a run's exit path, _safe_stop, sends neutral first)."""
+        for t in reversed(self.transports):
+            try:
+                t.close()
+            except Exception as e:
+                log.error("%s: close failed: %r", t.name, e)
+        self._instance.release()
+
     def _safe_stop(self) -> None:
         """Neutral thrusters and stopped ballast, sent more than once (UDP), on every exit path."""
         try:
@@ -708,13 +772,7 @@ class Daemon:
             self.event("stop", f"depth-bridge stopped ({self.stop_reason or 'exit'}): neutral", "notice")
         except Exception as e:
             log.error("could not report the stop: %r", e)
-        if self._trace:
-            self._trace.close()
-        for t in reversed(self.transports):
-            try:
-                t.close()
-            except Exception as e:
-                log.error("%s: close failed: %r", t.name, e)
+        self.close()                    # the trace first (it was added last), the lock last
         # After the transports closed: their counters include what left while closing
         # (the stop event, the flight log's last records).
         stats = self.stats()

@@ -1,10 +1,15 @@
 """The daemon's config file: sections, checks, and the parsed result."""
 from __future__ import annotations
 
+import os
+import re
+import stat
+import tempfile
 from pathlib import Path
 from typing import Any
 
-from .config import ACTUATORS, CONFIG_DIR, CONTROLLER, ConfigError, Key, Section, check_design, load
+from .config import (ACTUATORS, CONFIG_DIR, CONTROLLER, ConfigError, Key, OptionError, Section, check_design,
+                     file_kind, load_toml, validate)
 from .failsafe import ACTIONS, FailsafeConfig
 
 DEPTH_SOURCES = ("SCALED_PRESSURE2", "GLOBAL_POSITION_INT", "VFR_HUD", "CAN")
@@ -32,6 +37,10 @@ MAVLINK = Section("mavlink", (
     Key("pilot_release_s", float, 5.0, 0.5, 600.0,
         doc="after another writer was seen on the thrust channel, take it back once the channel has "
             "rested at neutral this long"),
+    Key("peer", str, "", doc="on a udpin endpoint: the autopilot's address host:port, the only sender "
+                             "listened to (\"\": the address its first valid heartbeat comes from)"),
+    Key("gcs_peer", str, "", doc="on a udpin gcs_endpoint: the ground station's address host:port "
+                                 "(\"\": the address the first valid heartbeat comes from)"),
     Key("receive", str, "per_tick", choices=("per_tick", "on_arrival"),
         doc="per_tick: read the UDP sockets once at each tick, arrival times from the kernel "
             "(one wake-up per tick); on_arrival: wake for every datagram (serial and TCP links always do)"),
@@ -68,6 +77,10 @@ SETPOINT = Section("setpoint", (
     Key("profile_file", str, "", doc="CSV time_s,depth_m for source = profile (relative to this file)"),
     Key("min_m", float, 0.0, 0.0, 11000.0),
     Key("max_m", float, 100.0, 0.0, 11000.0),
+    Key("mavlink_system_id", int, 255, 1, 255,
+        doc="source = mavlink: setpoints are taken from this system id only"),
+    Key("mavlink_component_id", int, 190, 0, 255,
+        doc="... and this component id (190: a ground station; 0: any component of that system)"),
 ))
 
 THRUSTERS = Section("thrusters", (
@@ -193,16 +206,52 @@ class DaemonConfig:
     def __init__(self, path: str | Path):
         self.path = Path(path)
         src = str(self.path)
-        self.raw: dict[str, dict[str, Any]] = load(self.path, SCHEMA)
+        doc = load_toml(self.path)
+        if not doc:
+            # Said as such: with every key at its default, the first complaint would be the
+            # missing MAVLink link, which sends the reader looking for a typo in a key.
+            what = ("the file is empty (0 bytes)" if self.path.stat().st_size == 0 else
+                    "the file holds no sections or keys (only comments and blank lines)")
+            raise ConfigError(f"{src}: {what}; a daemon config names at least its link, "
+                              f"e.g. [mavlink] endpoint = \"udpout:127.0.0.1:14551\" (see config/bridge.toml)")
+        self.raw: dict[str, dict[str, Any]] = validate(doc, SCHEMA, src)
         self.controller = check_design(self.raw, src)
         r = self.raw
         sp = r["setpoint"]
         if sp["min_m"] > sp["max_m"]:
             raise ConfigError(f"{src}: [setpoint] min_m = {sp['min_m']} is above max_m = {sp['max_m']}")
+        # Every setpoint the daemon can be given (profile, MAVLink, Zenoh, a parameter) is clamped
+        # to [min_m, max_m]: a range reaching deeper than the max-depth failsafe's limit would
+        # fly the vehicle into the failsafe and out again, at the setpoint's command.
+        limit = r["failsafe"]["max_depth_m"]
+        if sp["max_m"] > limit:
+            raise ConfigError(f"{src}: [setpoint] max_m = {sp['max_m']:g} is deeper than [failsafe] max_depth_m "
+                              f"= {limit:g}; allowed: [setpoint] max_m <= [failsafe] max_depth_m (the setpoint "
+                              f"range must lie inside the failsafe's depth limit)")
+        self.profile = None
         if sp["source"] == "profile":
             if not sp["profile_file"]:
                 raise ConfigError(f"{src}: [setpoint] profile_file is required when source = \"profile\"")
             self.profile_path = (self.path.parent / sp["profile_file"]).resolve()
+            # Read now, not when the daemon starts: `check` then refuses a profile a run would.
+            from .setpoint import load_profile_csv
+            self.profile = load_profile_csv(self.profile_path,
+                                            f"{src}: [setpoint] profile_file = {sp['profile_file']!r}: ")
+        for key in ("endpoint", "gcs_endpoint"):
+            value = r["mavlink"][key]
+            problem = endpoint_problem(value) if value else None
+            if problem:
+                raise ConfigError(f"{src}: [mavlink] {key} = {value!r}: {problem}; allowed: {ENDPOINT_FORMS}")
+        for key, link in (("peer", "endpoint"), ("gcs_peer", "gcs_endpoint")):
+            value = r["mavlink"][key]
+            if not value:
+                continue
+            if not r["mavlink"][link].startswith("udpin:"):
+                raise ConfigError(f"{src}: [mavlink] {key} = {value!r}: a peer is named only for a udpin "
+                                  f"{link} (a udpout link talks to its own address alone)")
+            problem = endpoint_problem("udpin:" + value)
+            if problem:
+                raise ConfigError(f"{src}: [mavlink] {key} = {value!r}: {problem}; allowed: HOST:PORT")
         b = r["ballast"]
         if b["method"] == "relay" and b["valve_relay"] == b["pump_relay"]:
             raise ConfigError(f"{src}: [ballast] valve_relay and pump_relay are both {b['valve_relay']}")
@@ -254,4 +303,182 @@ def check_can(r: dict, src: str):
             if not c[key]:
                 raise ConfigError(f"{where}{key} is empty, but [outputs] actuators = \"can\"")
         roles += ["ballast", "thruster"]
+    # A device or a FIFO named as the DBC would be read for ever or block (cantools opens it
+    # as a file): refused from its stat, before it is opened.  What else is wrong with the
+    # path (missing, a directory) load_database says.
+    from .can_db import resolve_dbc
+    dbc = resolve_dbc(c["dbc_file"], src)
+    try:
+        mode = os.stat(dbc).st_mode
+    except OSError:
+        mode = None
+    if mode is not None and not (stat.S_ISREG(mode) or stat.S_ISDIR(mode)):
+        raise ConfigError(f"{where}dbc_file = {c['dbc_file']!r}: {dbc}: cannot read the DBC file: it is a "
+                          f"{file_kind(mode)}, not a regular file")
     return CanMap.from_config(c, where, src, roles=tuple(roles))
+
+
+# --- endpoints: their form, checked at load ------------------------------------------------------
+
+ENDPOINT_FORMS = ("udpin:HOST:PORT, udpout:HOST:PORT, udp:HOST:PORT, tcp:HOST:PORT, tcpin:HOST:PORT or a serial "
+                  "device /dev/...[,BAUD], with PORT in [1, 65535]")
+_NETWORK_KINDS = ("udpin", "udpout", "udp", "tcp", "tcpin")
+
+
+def endpoint_problem(endpoint: str) -> str | None:
+    """What is wrong with an endpoint's form, or None.
+
+    Only the form: whether the host resolves and a udpin port is free is the
+    machine's state, not the file's, and mavlink_link.check_endpoint asks
+    (check_run calls it, as connecting does).
+    """
+    kind = endpoint.split(":", 1)[0]
+    if kind in _NETWORK_KINDS:
+        parts = endpoint.split(":")
+        if len(parts) != 3:
+            return f"expected {kind}:HOST:PORT"
+        host, port_s = parts[1], parts[2]
+        if not host:
+            return "the host is empty"
+        if not re.fullmatch(r"[0-9]{1,10}", port_s):
+            return f"port {port_s!r} is not a number"
+        if not 1 <= int(port_s) <= 65535:
+            return f"port {int(port_s)} is outside [1, 65535]"
+        return None
+    if endpoint.startswith("/dev/"):
+        device, comma, baud = endpoint.partition(",")
+        if comma and not (re.fullmatch(r"[0-9]{1,8}", baud) and int(baud) > 0):
+            return f"baud rate {baud!r} is not a positive integer"
+        return None
+    return "not a known kind of endpoint"
+
+
+# --- what a run needs besides the file, checked before it opens a socket -------------------------
+
+def _nearest_existing(p: Path) -> tuple[Path, os.stat_result]:
+    """p itself, or the nearest of its parents that exists, with its stat (following symlinks)."""
+    for q in (p, *p.parents):
+        try:
+            return q, os.stat(q)
+        except (FileNotFoundError, NotADirectoryError):
+            continue
+    raise FileNotFoundError(f"no part of {p} exists")
+
+
+def _probe_write(d: Path) -> str | None:
+    """None if a file can be made in directory d, else why not.
+
+    By making one: as root, permission bits allow everything, but a read-only
+    mount, an immutable directory or a pseudo file system (/proc) still
+    refuses.  tempfile.TemporaryFile is an unnamed O_TMPFILE file where the
+    file system has those (nothing appears in d), else one unlinked at once.
+    """
+    try:
+        tempfile.TemporaryFile(dir=d).close()
+    except OSError as e:
+        return e.strerror or str(e)
+    return None
+
+
+def dir_problem(value: str) -> str | None:
+    """Why the flight log cannot be written in directory `value`, or None.
+
+    FlightLog makes the directory with its parents (mkdir -p) and writes files
+    in it, so it must be a directory that is writable, or one that can be made
+    in the nearest directory above it that exists.
+    """
+    d = Path(value)
+    try:
+        q, st = _nearest_existing(d)
+    except OSError as e:
+        return e.strerror or str(e)
+    if not stat.S_ISDIR(st.st_mode):
+        if q == d:
+            return f"it is a {file_kind(st.st_mode)}, not a directory"
+        return f"{q} is a {file_kind(st.st_mode)}, not a directory, so no directory can be made under it"
+    why = _probe_write(q)
+    if why is None:
+        return None
+    if q == d:
+        return f"files cannot be written in it ({why})"
+    return f"it does not exist and cannot be made: files cannot be written in {q} ({why})"
+
+
+def file_problem(value: str) -> str | None:
+    """Why a file the daemon opens for writing at `value` (the trace, the stats) cannot be, or None.
+
+    open(..., "w") makes the file but not its directory, so the directory must exist.
+    """
+    f = Path(value)
+    try:
+        q, st = _nearest_existing(f)
+    except OSError as e:
+        return e.strerror or str(e)
+    if q == f:
+        if stat.S_ISDIR(st.st_mode):
+            return "it is a directory"
+        if not os.access(f, os.W_OK):
+            return "it is not writable (permission denied)"
+        return None
+    if not stat.S_ISDIR(st.st_mode):
+        return f"{q} is a {file_kind(st.st_mode)}, not a directory"
+    if q != f.parent:
+        return f"the directory {f.parent} does not exist"
+    why = _probe_write(q)
+    return None if why is None else f"files cannot be written in the directory {q} ({why})"
+
+
+def check_run(cfg: DaemonConfig, *, lockstep: bool = False, log_dir: str | None = None,
+              trace_path: str | None = None, stats_path: str | None = None) -> None:
+    """Every check a run makes before it opens a socket, beyond the file's own (DaemonConfig).
+
+    `depth-bridge check` and `depth-bridge run` both call this with the same
+    options, so what one refuses the other refuses with the same message, and
+    a run refused here has opened no socket and taken no lock.  Raises
+    ConfigError (the config's key named), OptionError (a command-line option
+    named), both exit 2, or EndpointError (exit 3) when an endpoint's host does
+    not resolve or its udpin port is taken.  Makes nothing on disk.
+    """
+    src = str(cfg.path)
+    if lockstep and cfg["depth"]["source"] == "CAN":
+        raise ConfigError(f"{src}: [depth] source = 'CAN': --lockstep needs the depth on MAVLink (CAN depth "
+                          f"frames carry no sample time); run free (--speedup) over CAN")
+    if log_dir is not None:
+        if log_dir:
+            why = dir_problem(log_dir)
+            if why:
+                raise OptionError(f"--log-dir {log_dir!r}: {why}; allowed: a writable directory, or one that "
+                                  f"can be made (it overrides [log] dir of {src})")
+    elif cfg["log"]["dir"]:
+        why = dir_problem(cfg["log"]["dir"])
+        if why:
+            raise ConfigError(f"{src}: [log] dir = {cfg['log']['dir']!r}: {why}; allowed: a writable directory, "
+                              f"or one that can be made (\"\": no flight log)")
+    for option, value in (("--trace", trace_path), ("--stats", stats_path)):
+        if value:
+            why = file_problem(value)
+            if why:
+                raise OptionError(f"{option} {value!r}: {why}; allowed: a writable file in a directory that "
+                                  f"exists")
+    m = cfg["mavlink"]
+    if not m["endpoint"]:
+        return                           # no MAVLink node: no key is read and no MAVLink socket opened
+    from .mavlink_link import EndpointError, SigningKeyError, check_endpoint, load_signing_key
+    if m["signing_key_file"]:
+        try:
+            load_signing_key(m["signing_key_file"])
+        except SigningKeyError as e:
+            raise ConfigError(f"{src}: [mavlink] signing_key_file = {m['signing_key_file']!r}: {e}") from None
+    for key in ("endpoint", "gcs_endpoint"):
+        value = m[key]
+        if not value:
+            continue
+        try:
+            check_endpoint(value)        # resolves the host; probes a udpin port (bound and closed again)
+        except EndpointError as e:
+            why = str(e)
+            for lead in (f"endpoint {value!r}: ", f"endpoint {value!r} "):
+                if why.startswith(lead):
+                    why = why[len(lead):]
+                    break
+            raise EndpointError(f"{src}: [mavlink] {key} = {value!r}: {why}") from None

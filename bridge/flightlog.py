@@ -1,36 +1,51 @@
 """The flight log: every tick, every event and the raw MAVLink traffic, on disk.
 
-The loop only appends to in-memory queues (a reference to the tick's
-record, or the bytes of a MAVLink frame); a writer thread encodes and
-writes them, flushes at least every ``flush_s`` and rotates files by size.
-After a SIGKILL the files are readable up to the last flush (the data is
+The loop only appends to bounded in-memory queues (a reference to the
+tick's record, or the bytes of a MAVLink frame); a writer thread encodes
+and writes them at least every ``flush_s`` and rotates files by size.
+After a SIGKILL the files are readable up to the last write (the data is
 in the kernel by then; an fsync every few seconds covers a power cut too).
 
-Files in the log directory, per run (``<stem>`` = flight-YYYYmmdd-HHMMSS):
+No disk error reaches the loop (see ``logfile.py``): each record and frame
+is written whole or not at all, what cannot be written (a full disk, an
+I/O error, a queue full because the disk stalls) is dropped and counted
+per stream, the outage is reported once (``on_report``, delivered on the
+loop thread in ``service``) and so is its end, with what was lost.  The
+.jsonl and the .tlog are written independently, neither's backlog kept
+through an outage, so both resume as soon as the disk takes writes.
+
+Files in the log directory, per run (``<stem>`` = flight-YYYYmmdd-HHMMSS, or
+``flight-YYYYmmdd-HHMMSS-1``, ``-2``, ... when that name is taken: files are
+created exclusively and never replace one, whether another daemon started
+in the same second or the wall clock stepped back):
 
 - ``<stem>.jsonl`` (then ``<stem>.1.jsonl``, ...): one JSON object per line,
   ``{"type": "tick", ...}`` with the tick's record, or ``{"type": "event", ...}``;
 - ``<stem>.tlog`` (then ``<stem>.1.tlog``, ...): pymavlink's telemetry log
   format (8-byte big-endian microseconds since the epoch, then the frame),
   both directions, readable by ``mavlogdump.py``.
+
+A file is created when there is something to write into it (no empty files
+from rotation or from an outage).
 """
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import math
-import os
 import struct
 import threading
 import time
 from collections import deque
 from pathlib import Path
 
+from .logfile import NAME_TRIES, LogStream, WriteReport, describe, open_exclusive
 from .transports import TickRecord, Transport
 
 log = logging.getLogger("depth-bridge")
 
-QUEUE_MAX = 200_000        # records held if the disk stalls (about 20 s at 10 kHz); beyond, counted as lost
+QUEUE_MAX = 200_000        # records (and, apart, frames) held if the disk stalls; beyond, dropped and counted
 
 
 def _num(x):
@@ -49,35 +64,22 @@ def tick_dict(rec: TickRecord) -> dict:
     }
 
 
-class _RotatingFile:
-    def __init__(self, directory: Path, stem: str, suffix: str, max_bytes: int, mode: str):
-        self.dir, self.stem, self.suffix, self.max_bytes, self.mode = directory, stem, suffix, max_bytes, mode
-        self.index = 0
-        self.paths: list[Path] = []
-        self._open()
+def _take(q: deque) -> list:
+    """What the loop has queued so far (it keeps appending meanwhile: popleft is atomic)."""
+    return [q.popleft() for _ in range(len(q))]
 
-    def _open(self) -> None:
-        name = f"{self.stem}{'' if self.index == 0 else f'.{self.index}'}{self.suffix}"
-        path = self.dir / name
-        self.f = open(path, self.mode)
-        self.paths.append(path)
-        self.size = 0
 
-    def write(self, data) -> None:
-        if self.size and self.size + len(data) > self.max_bytes:
-            self.f.close()
-            self.index += 1
-            self._open()
-        self.f.write(data)
-        self.size += len(data)
+def _encode_record(r) -> str:
+    if isinstance(r, TickRecord):
+        return json.dumps(tick_dict(r), separators=(",", ":")) + "\n"
+    _, t, kind, text, sev = r
+    return json.dumps({"type": "event", "unix_time_s": t, "kind": kind, "text": text, "severity": sev},
+                      separators=(",", ":")) + "\n"
 
-    def flush(self, sync: bool) -> None:
-        self.f.flush()
-        if sync:
-            os.fsync(self.f.fileno())
 
-    def close(self) -> None:
-        self.f.close()
+def _encode_frame(item) -> bytes:
+    t, buf = item
+    return struct.pack(">Q", int(t * 1.0e6) & ~3) + buf
 
 
 class FlightLog(Transport):
@@ -88,34 +90,37 @@ class FlightLog(Transport):
         self.dir = Path(directory)
         self.dir.mkdir(parents=True, exist_ok=True)
         self.stem = time.strftime("flight-%Y%m%d-%H%M%S", time.gmtime())
+        self._claimed = False
         self.max_bytes, self.flush_s, self.fsync_s = max_bytes, flush_s, fsync_s
         self._records: deque = deque()
         self._frames: deque = deque()
-        self.lost = 0
         self.queue_max = 0           # the most records + frames waiting at one drain (bounded: QUEUE_MAX each)
-        self.written_records = 0
-        self.written_frames = 0
+        self._jsonl = LogStream("jsonl", lambda i: open_exclusive(self.dir, self.stem, ".jsonl", i), max_bytes)
+        self._tlog = LogStream("tlog", lambda i: open_exclusive(self.dir, self.stem, ".tlog", i), max_bytes)
+        self.report = WriteReport("flight log", [self._jsonl, self._tlog], {"jsonl": "records", "tlog": "frames"})
+        self.on_report = None        # (kind, text, severity): the daemon's event and STATUSTEXT
+        self._tlog_first = False     # which stream writes first, alternated: neither gets freed space first
+        self._last_sync = time.monotonic()
+        self._writer_errors = 0
+        self._closed = False
         self._stop = threading.Event()
-        self._jsonl = _RotatingFile(self.dir, self.stem, ".jsonl", max_bytes, "w")
-        self._tlog = _RotatingFile(self.dir, self.stem, ".tlog", max_bytes, "wb")
         self._thread = threading.Thread(target=self._writer, name="flightlog", daemon=True)
 
     # -- the loop's side: append only ---------------------------------------------
     def start(self) -> None:
         self._thread.start()
-        log.info("flight log: %s/%s.{jsonl,tlog}", self.dir, self.stem)
 
     def on_tick(self, rec: TickRecord) -> None:
         if len(self._records) < QUEUE_MAX:
             self._records.append(rec)
         else:
-            self.lost += 1
+            self._jsonl.dropped += 1
 
     def on_event(self, kind: str, text: str, severity: str = "info") -> None:
         if len(self._records) < QUEUE_MAX:
             self._records.append(("event", time.time(), kind, text, severity))
         else:
-            self.lost += 1
+            self._jsonl.dropped += 1
 
     def frame(self, buf: bytes, unix_s: float | None = None) -> None:
         """A raw MAVLink frame, sent or received, stamped with its arrival (the kernel's receive
@@ -123,61 +128,110 @@ class FlightLog(Transport):
         if len(self._frames) < QUEUE_MAX:
             self._frames.append((time.time() if unix_s is None else unix_s, bytes(buf)))
         else:
-            self.lost += 1
+            self._tlog.dropped += 1
+
+    def service(self, t_s: float) -> None:
+        """The writer's reports (an outage, its end), on the loop thread: the daemon's hook sends them."""
+        if self.report.notices:
+            self.report.deliver(self.on_report)
+
+    @property
+    def lost(self) -> int:
+        return self._jsonl.lost + self._tlog.lost
+
+    @property
+    def written_records(self) -> int:
+        return self._jsonl.written
+
+    @property
+    def written_frames(self) -> int:
+        return self._tlog.written
 
     def counters(self) -> dict:
-        return {"records": self.written_records, "frames": self.written_frames, "lost": self.lost,
-                "queue_max": self.queue_max,
+        return {"records": self._jsonl.written, "frames": self._tlog.written, "lost": self.lost,
+                "lost_records": self._jsonl.lost, "lost_frames": self._tlog.lost,
+                "write_failures": self.report.outages, "queue_max": self.queue_max,
                 "files": [p.name for p in self._jsonl.paths + self._tlog.paths]}
 
     # -- the writer thread --------------------------------------------------------------
-    def _drain(self) -> None:
-        recs, frames = self._records, self._frames
+    def _claim(self) -> None:
+        """The run's stem, taken by creating its first .jsonl exclusively, when the first record
+        or frame is to be written (a run that writes nothing leaves no file).  A stem in use (another daemon started in the same second, a clock stepped
+        back) moves on to <stem>-1, -2, ...: one run's .jsonl and .tlog keep the same stem."""
+        base = self.stem
+        for k in range(NAME_TRIES):
+            stem = base if k == 0 else f"{base}-{k}"
+            if (self.dir / f"{stem}.tlog").exists():
+                continue
+            path = self.dir / f"{stem}.jsonl"
+            try:
+                f = open(path, "xb", buffering=0)
+            except FileExistsError:
+                continue
+            self.stem, self._claimed = stem, True
+            self._jsonl.f, self._jsonl.size = f, 0
+            self._jsonl.paths.append(path)
+            log.info("flight log: %s/%s.{jsonl,tlog}", self.dir, stem)
+            return
+        raise OSError(errno.EEXIST, f"no free flight log name for {base} after {NAME_TRIES} tries")
+
+    def _cycle(self, sync: bool) -> None:
+        """One drain of both queues: each stream writes what it has, or drops and counts it."""
+        rep = self.report
+        rep.begin_cycle()
+        recs, frames = _take(self._records), _take(self._frames)
         waiting = len(recs) + len(frames)
         if waiting > self.queue_max:
             self.queue_max = waiting
-        parts = []
-        while recs:
-            r = recs.popleft()
-            if isinstance(r, TickRecord):
-                parts.append(json.dumps(tick_dict(r), separators=(",", ":")))
-            else:
-                _, t, kind, text, sev = r
-                parts.append(json.dumps({"type": "event", "unix_time_s": t, "kind": kind, "text": text,
-                                         "severity": sev}, separators=(",", ":")))
-            self.written_records += 1
-            if len(parts) >= 1000:
-                self._jsonl.write("\n".join(parts) + "\n")
-                parts = []
-        if parts:
-            self._jsonl.write("\n".join(parts) + "\n")
-        while frames:
-            t, buf = frames.popleft()
-            usec = int(t * 1.0e6) & ~3
-            self._tlog.write(struct.pack(">Q", usec) + buf)
-            self.written_frames += 1
+        claim_err = None
+        if not self._claimed and waiting:
+            try:
+                self._claim()
+            except OSError as e:
+                claim_err = e
+        jobs = [(self._jsonl, recs, _encode_record), (self._tlog, frames, _encode_frame)]
+        if self._tlog_first:
+            jobs.reverse()
+        self._tlog_first = not self._tlog_first
+        for stream, items, encode in jobs:
+            if claim_err is not None:        # no file to write in: what is queued is lost
+                if items:
+                    stream.fail(claim_err, len(items))
+                continue
+            stream.write([encode(x) for x in items], sync)
+        rep.end_cycle()
 
     def _writer(self) -> None:
-        last_sync = time.monotonic()
         while not self._stop.wait(self.flush_s):
+            sync = time.monotonic() - self._last_sync >= self.fsync_s
             try:
-                self._drain()
-                sync = time.monotonic() - last_sync >= self.fsync_s
-                self._jsonl.flush(sync)
-                self._tlog.flush(sync)
-                if sync:
-                    last_sync = time.monotonic()
-            except OSError as e:          # a full disk must not stop the vehicle; it is logged
-                log.error("flight log write failed: %s", e)
+                self._cycle(sync)
+            except Exception as e:        # a bug here must not end the writer (the queues would only fill)
+                self._writer_errors += 1
+                if self._writer_errors == 1:
+                    log.exception("flight log writer: %r", e)
+            if sync:
+                self._last_sync = time.monotonic()
 
     def close(self) -> None:
+        """Stop the writer, write what is queued, close: never raises (it runs on every exit path)."""
+        if self._closed:
+            return
+        self._closed = True
         self._stop.set()
         if self._thread.is_alive():
             self._thread.join(timeout=5)
+        if self._thread.is_alive():
+            # A write that does not return (a disk that stopped answering): leave the files to it.
+            n_r, n_f = len(self._records), len(self._frames)
+            self._jsonl.dropped += n_r
+            self._tlog.dropped += n_f
+            log.error("flight log: the writer is stuck in a write; %d records and %d frames not written", n_r, n_f)
+            return
         try:
-            self._drain()
-            self._jsonl.flush(True)
-            self._tlog.flush(True)
+            self._cycle(True)
+        except Exception as e:
+            log.error("flight log: the last records were not written: %s", describe(e))
         finally:
             self._jsonl.close()
             self._tlog.close()

@@ -26,10 +26,13 @@ from .autopilot_watch import AutopilotState, ChannelEcho, DepthSourceCheck, Rate
 from .config import ConfigError
 from .depth import DepthValidator
 from .transports import ActuatorSink, Transport
-from .mavlink_link import (RC_IGNORE, FastDecoder, SigningKeyError, ballast_to_relays, ballast_to_servo_us, connect,
-                           enable_rx_stamps, is_datagram, last_rx_realtime_s, link_fd, load_signing_key, mavlink,
-                           msg_ids, override_channels, pressure_to_depth_m, pwm_pct_to_us, recv_datagram,
-                           relative_alt_to_depth_m, setup_signing, vfr_alt_to_depth_m)
+from .mavlink_link import (RC_IGNORE, ArrivalClock, FastDecoder, SigningKeyError, UdpPeer, ballast_to_relays,
+                           ballast_to_servo_us, connect, decode_datagram, enable_rx_stamps, is_datagram,
+                           last_rx_realtime_s, link_fd, load_signing_key, looks_like_mavlink, mavlink, msg_ids,
+                           override_channels, pressure_to_depth_m, pwm_pct_to_us, relative_alt_to_depth_m,
+                           setup_signing, vfr_alt_to_depth_m)
+from .mavlink_link import frame_msgid
+from .ratelog import RateLimitedLog
 
 log = logging.getLogger("depth-bridge")
 
@@ -43,7 +46,15 @@ PARAM_READ_RETRY_S = 1.0
 PARAM_READ_TRIES = 3
 TEXT_LOG_PER_S = 5.0      # the autopilot's STATUSTEXT: at most this many log lines a second, the rest counted
 DRAIN_MAX = 256          # messages handled per poll pass, so a flood cannot hold a tick
+DROP_MAX = 65536         # foreign and junk datagrams dropped per pass (cheaply: they are not parsed)
+BACKLOG_MAX = 16384      # ... and after a stall of the loop, so what came meanwhile is all read at once
+GCS_PEERS_MAX = 4        # ground stations heard on one udpin gcs_endpoint
+STALL_S = 0.25           # wall seconds between passes that make a stall
 _ALL = 0
+SETPOINT_ID = mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED
+# The daemon's events the autopilot (and every ground station on the links) is told of.
+STATUSTEXT_EVENTS = frozenset({"failsafe_entered", "failsafe_cleared", "stop", "setpoint_refused",
+                               "depth_source_refused", "log_write_failed", "log_write_resumed"})
 
 
 class Counters(dict):
@@ -74,7 +85,16 @@ class MavlinkNode(Transport, ActuatorSink):
         self.links = [self.ap]
         if m["gcs_endpoint"]:
             self.links.append(connect(m["gcs_endpoint"], self.sysid, self.compid))
+        # UDP links talk to and hear one peer each (the autopilot; the ground station).
+        self.peers = {}
+        for c, peer, places in zip(self.links, (m["peer"], m["gcs_peer"]), (1, GCS_PEERS_MAX)):
+            if is_datagram(c):
+                self.peers[c] = UdpPeer(c, peer, relock_after_s=cfg["failsafe"]["heartbeat_timeout_s"],
+                                        max_peers=places)
         self._fds = {link_fd(c): c for c in self.links}
+        self._arrivals = ArrivalClock()
+        self._rx_addr = None                    # the sender of the datagram being handled
+        self._last_pass_mono: dict = {}
         # Arrival times from the kernel, on UDP links in clocked runs (lockstep uses the
         # vehicle's own stamps).  Receiving once per tick needs them on every link.
         self._from_mono = None if lockstep else from_monotonic
@@ -87,7 +107,6 @@ class MavlinkNode(Transport, ActuatorSink):
         self._backlog = False
         self._rx_t = 0.0                        # arrival of the datagram being handled, daemon clock
         self._rx_conn = None                    # ... or the link to ask the kernel for it
-        self._rt_to_mono = 0.0                  # CLOCK_REALTIME - CLOCK_MONOTONIC, taken per pass
         self.signing = bool(m["signing_key_file"])
         if self.signing:
             try:
@@ -142,6 +161,9 @@ class MavlinkNode(Transport, ActuatorSink):
         # with signing, whose checks (and unsigned-frame policy) stay pymavlink's.
         self._fast = FastDecoder(self.depth_source) if depth_msgs and not self.signing else None
         self._logged_kinds: set[str] = set()
+        self.rlog = RateLimitedLog(log)
+        sp = cfg["setpoint"]
+        self._setpoint_from = (sp["mavlink_system_id"], sp["mavlink_component_id"])
         self.ap_heartbeat_t: float | None = None
         self.last_stamp_ms = -1
         # Hooks the daemon fills in.
@@ -175,9 +197,7 @@ class MavlinkNode(Transport, ActuatorSink):
     # -- logging bad input once per kind --------------------------------------
     def _bad(self, kind: str, detail: str) -> None:
         self._counters.inc("bad_" + kind)
-        if kind not in self._logged_kinds:
-            self._logged_kinds.add(kind)
-            log.warning("ignored %s: %s (further ones are counted, not logged)", kind, detail)
+        self.rlog.warning("bad_" + kind, "ignored %s: %s (counted as bad_%s)", kind, detail, kind)
 
     # -- receive ----------------------------------------------------------------
     def set_frame_sink(self, sink) -> None:
@@ -328,30 +348,76 @@ class MavlinkNode(Transport, ActuatorSink):
 
     def _arrival(self, conn) -> float:
         """The daemon-clock arrival time of the datagram just read from conn."""
-        now = self.stamp()
         if self._kstamp[conn]:
             rt = last_rx_realtime_s(conn.port)
             if rt is not None:
-                t = self._from_mono(rt - self._rt_to_mono)
-                # A stamp from the future, or from before the clock stepped, is not believed.
-                if now - 60.0 < t <= now:
-                    return t
-        return now
+                return self._from_mono(self._arrivals.to_monotonic(rt))
+        return self.stamp()
 
     def _drain(self, conn) -> bool:
         """Handle what this link has received, bounded per pass so a flood cannot hold a
-        tick; True if the bound was reached (more may be waiting)."""
+        tick; True if the bound was reached (more may be waiting).
+
+        After a stall of the loop (a stopped process, a starved machine) the bound is
+        BACKLOG_MAX: what came meanwhile is read at once, so the newest sample is in
+        hand before anything is judged stale."""
         datagrams = is_datagram(conn)
-        if self._kstamp[conn]:
-            self._rt_to_mono = time.time() - time.monotonic()
-        handled = 0
-        while handled < DRAIN_MAX:
+        peer = self.peers.get(conn)
+        now_mono = time.monotonic()
+        last = self._last_pass_mono.get(conn, now_mono)
+        self._last_pass_mono[conn] = now_mono
+        budget = BACKLOG_MAX if now_mono - last > STALL_S else DRAIN_MAX
+        if self._kstamp[conn] and self._arrivals.begin(conn):
+            self._counters.inc("clock_steps")
+            self.rlog.warning("clock_step", "the wall clock stepped by %+.3f s: arrival times are kept on the "
+                              "monotonic clock", self._arrivals.step_s)
+        handled = dropped_n = 0
+        latest_sp = None
+        foreign0 = peer.foreign if peer is not None else 0
+        emptied = False
+        while handled < budget:
             try:
                 if datagrams:
-                    got = recv_datagram(conn, self._wanted, post=False, fast=self._fast)
-                    if got is None:
+                    # Drops (foreign senders, junk) cost a read and a compare each and have
+                    # their own, larger bound: a flood must not pile up in the kernel's queue
+                    # ahead of the peer's datagrams.
+                    left = DROP_MAX - dropped_n - (peer.foreign - foreign0 if peer is not None else 0)
+                    if left <= 0:
                         break
-                    msgs, dropped, skipped = got
+                    if peer is not None:
+                        got = peer.recv(left)
+                    else:
+                        raw = conn.recv()
+                        got = (raw, ("", 0)) if raw else None
+                    if got is None:
+                        emptied = peer is None or dropped_n + peer.foreign - foreign0 < DROP_MAX
+                        break
+                    data, addr = got
+                    if not looks_like_mavlink(data):
+                        dropped_n += 1
+                        self._counters.inc("rx_junk")         # not a MAVLink frame: not parsed
+                        self.rlog.warning("junk", "ignored datagrams that are not MAVLink (from %s:%d; counted as "
+                                          "rx_junk)", addr[0], addr[1])
+                        continue
+                    if frame_msgid(data) == SETPOINT_ID:
+                        # Only the newest setpoint of a pass can matter: keep it, decode it once
+                        # at the end.  A setpoint flood then costs a header read per message.
+                        dropped_n += 1
+                        self._counters.inc("setpoints_rx")
+                        src = (data[5], data[6]) if data[0] == 0xFD else (data[3], data[4])
+                        want_sys, want_comp = self._setpoint_from
+                        if src[0] != want_sys or want_comp not in (_ALL, src[1]):
+                            self._foreign_setpoint(*src)
+                            continue
+                        latest_sp = (bytes(data), addr)
+                        if self._frame_sink is not None:
+                            self._frame_sink(latest_sp[0], last_rx_realtime_s(conn.port) if self._kstamp[conn]
+                                             else None)
+                        continue
+                    handled += 1
+                    data = bytes(data)
+                    self._rx_addr = addr
+                    msgs, dropped, skipped = decode_datagram(conn, data, self._wanted, post=False, fast=self._fast)
                     if not skipped:
                         self._rx_conn, self._rx_t = conn, None     # taken when a handler asks
                     if dropped:
@@ -360,16 +426,23 @@ class MavlinkNode(Transport, ActuatorSink):
                     if self._frame_sink is not None and self._kstamp[conn]:
                         unix = last_rx_realtime_s(conn.port)      # the tlog's time: the arrival
                     if skipped:
-                        handled += 1
                         self._counters.inc("rx_unused")
+                        if peer is not None:
+                            peer.heard(addr)
                         if self._frame_sink is not None:
                             self._frame_sink(skipped, unix)
                         continue
+                    if msgs and peer is not None:
+                        peer.heard(addr)
+                        if conn is not self.ap and any(m.get_type() != "BAD_DATA" for m in msgs):
+                            self._offer_peer(conn, False)      # a ground station: any valid frame
                 else:
                     msg = conn.recv_msg()
                     if msg is None:
+                        emptied = True
                         break
-                    self._rx_conn, self._rx_t = None, self.stamp()
+                    handled += 1
+                    self._rx_conn, self._rx_t, self._rx_addr = None, self.stamp(), None
                     unix = None
                     msgs = [msg]
             except Exception as e:          # pymavlink raises on some malformed input
@@ -377,17 +450,52 @@ class MavlinkNode(Transport, ActuatorSink):
                     self._counters.inc("bad_signature")
                 else:
                     self._bad("decode_error", repr(e))
-                handled += 1
                 continue
             for msg in msgs:
-                handled += 1
                 if self._frame_sink is not None and msg.get_type() != "BAD_DATA":
                     self._frame_sink(msg.get_msgbuf(), unix)
                 try:
                     self._dispatch(conn, msg)
                 except Exception as e:      # a handler bug must not take the loop down
                     self._bad("handler_error", f"{msg.get_type()}: {e!r}")
-        return handled >= DRAIN_MAX
+        if latest_sp is not None:
+            self._rx_addr = latest_sp[1]
+            self._rx_conn, self._rx_t = conn, None
+            try:
+                for msg in decode_datagram(conn, latest_sp[0], None, post=False)[0]:
+                    self._dispatch(conn, msg)
+            except Exception as e:
+                self._bad("decode_error", repr(e))
+        if peer is not None and peer.foreign != foreign0:
+            # Datagrams from other senders, dropped unread (UdpPeer.recv): counted, and told
+            # at a bounded rate, once per pass at most.
+            self._counters.inc("rx_foreign", peer.foreign - foreign0)
+            a = peer.last_foreign
+            self.rlog.warning("foreign_" + conn.address, "ignored datagrams from %s:%d on %s: the link listens "
+                              "to its peer %s:%d (counted as rx_foreign)", a[0], a[1], conn.address, *peer.peer)
+        if self._kstamp[conn]:
+            self._arrivals.end(conn, emptied)
+        return not emptied
+
+    def _offer_peer(self, conn, autopilot: bool) -> None:
+        """A valid frame on conn: the autopilot's heartbeat on its link; any valid frame on the
+        ground-station link (MAVLink's CRC and, with signing, the signature make it valid)."""
+        peer = self.peers.get(conn)
+        if peer is None or self._rx_addr is None:
+            return
+        if (conn is self.ap) != autopilot:
+            return
+        took = peer.offer(self._rx_addr)
+        if took is None:
+            return
+        self._counters.inc("peer_locks")
+        who = "the autopilot" if autopilot else "a ground station"
+        if took == ():
+            log.info("%s: listening to %s:%d (%s's heartbeat came from there); other senders are ignored",
+                     conn.address, *self._rx_addr, who)
+        else:
+            log.warning("%s: %s:%d silent for %g s; listening to %s:%d instead (%s's valid heartbeat)",
+                        conn.address, *took, peer.relock_after_s, *self._rx_addr, who)
 
     def _dispatch(self, conn, msg) -> None:
         mtype = msg.get_type()
@@ -408,6 +516,7 @@ class MavlinkNode(Transport, ActuatorSink):
                 self._cross_check(msg)
         elif mtype == "HEARTBEAT":
             if (src_sys, src_comp) == (self.ap_sys, self.ap_comp):
+                self._offer_peer(conn, True)
                 if self.ap_heartbeat_t is None:
                     log.info("autopilot %d/%d heartbeat seen (type %d)", src_sys, src_comp, msg.type)
                 self.ap_heartbeat_t = self.vehicle_heard_t = (self.heartbeat_stamp() if self.lockstep
@@ -439,7 +548,17 @@ class MavlinkNode(Transport, ActuatorSink):
                 conn.mav.command_ack_send(msg.command, mavlink.MAV_RESULT_UNSUPPORTED, 0, 0, src_sys, src_comp)
         elif mtype == "SET_POSITION_TARGET_LOCAL_NED":
             if self._for_me(msg):
+                want_sys, want_comp = self._setpoint_from
+                if src_sys != want_sys or want_comp not in (_ALL, src_comp):
+                    self._foreign_setpoint(src_sys, src_comp)
+                    return
                 self._setpoint(msg)
+
+    def _foreign_setpoint(self, src_sys: int, src_comp: int) -> None:
+        self._counters.inc("setpoints_foreign")
+        want_sys, want_comp = self._setpoint_from
+        self.rlog.warning("setpoint_foreign", "ignored a setpoint from %d/%d: [setpoint] takes them from %d/%d only "
+                          "(counted as setpoints_foreign)", src_sys, src_comp, want_sys, want_comp)
 
     def _for_me(self, msg) -> bool:
         """MAVLink's routing rule: a broadcast (system 0), or our system and our component or all (0)."""
@@ -476,9 +595,8 @@ class MavlinkNode(Transport, ActuatorSink):
         reason = self.validator.offer(t, z, stamp_ms)
         if reason is None:
             self.last_stamp_ms = stamp_ms
-        elif reason not in self._logged_kinds:
-            self._logged_kinds.add(reason)
-            log.warning("depth sample rejected (%s): %r m from %s (further ones counted)", reason, z, mtype)
+        else:
+            self.rlog.warning("depth_" + reason, "depth sample rejected (%s): %r m from %s (counted)", reason, z, mtype)
 
     def _setpoint(self, msg) -> None:
         if msg.type_mask & mavlink.POSITION_TARGET_TYPEMASK_Z_IGNORE:
@@ -546,6 +664,7 @@ class MavlinkNode(Transport, ActuatorSink):
         if len(chunks) > 1:
             self._text_id = self._text_id % 65535 + 1
         tid = self._text_id if len(chunks) > 1 else 0
+        self._counters.inc("statustext_sent")
         self._fanout = True
         try:
             for c in self.links:
@@ -574,7 +693,7 @@ class MavlinkNode(Transport, ActuatorSink):
         self.check_acks(t_s)
 
     def on_event(self, kind: str, text: str, severity: str = "info") -> None:
-        if kind in ("failsafe_entered", "failsafe_cleared", "stop", "setpoint_refused", "depth_source_refused"):
+        if kind in STATUSTEXT_EVENTS:
             sev = {"critical": mavlink.MAV_SEVERITY_CRITICAL, "warning": mavlink.MAV_SEVERITY_WARNING}.get(
                 severity, mavlink.MAV_SEVERITY_NOTICE)
             self.statustext(sev, text)

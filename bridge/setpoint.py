@@ -2,35 +2,49 @@
 from __future__ import annotations
 
 import csv
+import io
+import math
 from pathlib import Path
 
 from controller.profiles import PiecewiseLinear, constant, paper_profile
-from .config import ConfigError
+from .config import ConfigError, read_regular_file
 
 
-def load_profile_csv(path: Path) -> PiecewiseLinear:
-    """A CSV with a header row and columns time_s, depth_m."""
+def load_profile_csv(path: Path, where: str = "") -> PiecewiseLinear:
+    """A CSV with a header row and columns time_s, depth_m.
+
+    A refusal is "<where><path>: <why>"; the daemon's config passes the file
+    and key that name the profile as ``where``.  The profile is read as a
+    config is (config.read_regular_file): a regular file, of bounded size.
+    """
     try:
-        with open(path, newline="") as f:
-            rows = list(csv.reader(f))
-    except OSError as e:
-        raise ConfigError(f"{path}: cannot read the setpoint profile ({e.strerror})") from None
+        data = read_regular_file(path, "setpoint profile")
+    except ConfigError as e:
+        raise ConfigError(f"{where}{e}") from None
+    try:
+        rows = list(csv.reader(io.StringIO(data.decode("utf-8"), newline="")))
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{where}{path}: not UTF-8 text ({e.reason} at byte {e.start})") from None
+    except csv.Error as e:               # a NUL byte, a field over the csv module's limit, ...
+        raise ConfigError(f"{where}{path}: not a CSV file ({e})") from None
     if not rows or [c.strip() for c in rows[0][:2]] != ["time_s", "depth_m"]:
-        raise ConfigError(f"{path}: line 1 must be the header 'time_s,depth_m'")
+        raise ConfigError(f"{where}{path}: line 1 must be the header 'time_s,depth_m'")
     times, depths = [], []
     for i, row in enumerate(rows[1:], start=2):
         if not row or not "".join(row).strip():
             continue
         try:
             t, z = float(row[0]), float(row[1])
+            if not (math.isfinite(t) and math.isfinite(z)):      # a NaN setpoint passes any clamp
+                raise ValueError
         except (ValueError, IndexError):
-            raise ConfigError(f"{path}: line {i}: {','.join(row)!r} is not two numbers") from None
+            raise ConfigError(f"{where}{path}: line {i}: {','.join(row)!r} is not two finite numbers") from None
         times.append(t)
         depths.append(z)
     try:
         return PiecewiseLinear(times, depths)
     except ValueError as e:
-        raise ConfigError(f"{path}: {e}") from None
+        raise ConfigError(f"{where}{path}: {e}") from None
 
 
 class Setpoint:
@@ -43,7 +57,10 @@ class Setpoint:
         if self.source == "paper":
             self._f = paper_profile
         elif self.source == "profile":
-            self._f = load_profile_csv(cfg.profile_path)
+            # Read and checked when the config was loaded (DaemonConfig.profile), so `check` refuses
+            # what a run would; a stand-in config without it is read here.
+            prof = getattr(cfg, "profile", None)
+            self._f = prof if prof is not None else load_profile_csv(cfg.profile_path)
         else:
             self._f = constant(sp["depth_m"])
         self.external_m: float | None = None

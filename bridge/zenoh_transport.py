@@ -225,8 +225,7 @@ class ZenohTransport(Transport):
         else:                                   # resume: the configured setpoint
             z = d.cfg["setpoint"]["depth_m"]
         accepted, in_force, reason = d.external_setpoint(z, origin="zenoh")
-        return accepted, self._answer(name, accepted, reason, requested_m=z, clamped=reason == "clamped",
-                                      setpoint_m=_num(in_force))
+        return accepted, self._answer(name, accepted, reason, requested_m=z, setpoint_m=_num(in_force))
 
     def _refuse(self, query, name: str, kind: str, reason: str) -> None:
         with self._lock:

@@ -76,8 +76,10 @@ def test_starts_disarmed_without_thrust_or_windup_then_arms_and_flies_the_paper_
                      log={"summary_period_s": 5.0})
     b = procs.bridge(cfg, "--speedup", "10", "--duration", "360")
     assert log_has(procs, "bridge", r"failsafe entered: vehicle_disarmed"), procs.log("bridge")
-    # Two summary lines in hold: the vehicle stays disarmed for 10 s of mission or more.
-    assert sitl.wait_for(lambda: len(re.findall(r"failsafe hold", procs.log("bridge"))) >= 2, 60)
+    # Three summary lines in hold with depth: the vehicle stays disarmed, with depth, for 10 s
+    # of mission or more (however late the vehicle's first sample came on a busy machine).
+    held_with_depth = re.compile(r"\| depth [0-9.]+ m sp [^|]*\|[^|]*\|[^|]*\| failsafe hold")
+    assert sitl.wait_for(lambda: len(held_with_depth.findall(procs.log("bridge"))) >= 3, 60)
     pilot = gcs(mav_client, port)
     assert command(pilot, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mavlink.MAV_RESULT_ACCEPTED
     assert log_has(procs, "bridge", r"failsafe cleared: vehicle_disarmed"), procs.log("bridge")
@@ -239,15 +241,19 @@ def test_bridge_ardusub_toml_flies_against_the_simulator_in_its_ardusub_default(
     mavlink-router would; the pilot armed it before the daemon started (arm = false there); a
     mission computer on the daemon's port sends the setpoint, and the daemon dives to it."""
     dport = sitl.free_udp_port()
+    # Beside a real ArduSub, mavlink-router forwards the mission computer's setpoints from its
+    # own address, the one the daemon's udpin link listens to.  The simulator is no router:
+    # the mission computer here has the daemon's ground-station port instead.
+    gport = sitl.free_udp_port()
     cfg = sitl.write_config(tmp_path / "ardusub.toml", base=CONFIG_DIR / "bridge-ardusub.toml",
-                            mavlink={"endpoint": f"udpin:127.0.0.1:{dport}"})
+                            mavlink={"endpoint": f"udpin:127.0.0.1:{dport}", "gcs_endpoint": f"udpin:127.0.0.1:{gport}"})
     b = procs.bridge(cfg, "--speedup", "10")
     procs.start(["-m", "sim.cli", "vehicle", "--endpoint", f"udpout:127.0.0.1:{dport}", "--speedup", "10",
                  "--sitl", "armed_at_boot=true", "--json", str(tmp_path / "vehicle.json")], "vehicle")
     assert log_has(procs, "bridge", r"autopilot: armed, mode MANUAL"), procs.log("bridge")
     assert log_has(procs, "bridge", r"surface pressure from the autopilot's BARO2_GND_PRESS"), procs.log("bridge")
     assert log_has(procs, "bridge", r"in control at"), procs.log("bridge")
-    pilot = mav_client(f"udpout:127.0.0.1:{dport}", 255, 190)  # the mission computer, on the daemon's port
+    pilot = mav_client(f"udpout:127.0.0.1:{gport}", 255, 190)  # the mission computer
     end = time.monotonic() + 90
     target = 3.0
     depth = None
@@ -259,7 +265,10 @@ def test_bridge_ardusub_toml_flies_against_the_simulator_in_its_ardusub_default(
             break
         time.sleep(0.5)
     assert depth and abs(depth[-1] - target) < 0.3, procs.log("bridge")
-    assert "failsafe entered: depth_stale" not in procs.log("bridge")
+    # Not one stale sample once in control (before it, a vehicle slow to start on a busy
+    # machine is seconds of mission at 10x, really without depth).
+    flying = procs.log("bridge").split("in control at", 1)[1]
+    assert "failsafe entered: depth_stale" not in flying, procs.log("bridge")
     b.send_signal(signal.SIGTERM)
     assert wait_exit(b, 10) == 0
 

@@ -28,3 +28,13 @@ def test_the_bare_loop_and_the_tick_bench_measure_something():
     r = bench_tick(types.SimpleNamespace(quick=True))
     assert len(r["tick_us"]) == 60 and all(t > 0 for t in r["tick_us"])
     assert {row[0] for row in r["rows"]} >= {"daemon tick median", "daemon tick / bare"}
+
+
+def test_the_flood_bench_drops_every_datagram_it_sends_and_compares_with_a_floor():
+    from bench.flood import BATCH, bench_flood
+    r = bench_flood(types.SimpleNamespace(quick=True))
+    assert r["dropped"] == 10 * BATCH                       # every stranger's datagram counted, none parsed
+    assert len(r["node_us"]) == len(r["floor_us"]) == 10
+    assert all(x > 0 and math.isfinite(x) for x in r["node_us"] + r["floor_us"])
+    assert [row[0] for row in r["rows"]][:3] == ["drop one foreign datagram, median", "bare recvfrom_into, median",
+                                                 "drop / bare"]

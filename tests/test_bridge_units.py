@@ -331,5 +331,4 @@ def test_depth_on_can_with_commands_on_mavlink_builds_and_decodes_only_what_it_h
             assert (mavlink.MAVLINK_MSG_ID_SCALED_PRESSURE2 in w) == has_depth
             assert mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW not in w
         finally:
-            for t in d.transports:
-                t.close()
+            d.close()

@@ -84,6 +84,7 @@ def test_lockstep_with_the_preview_the_daemon_looks_ahead_along_the_planned_prof
     assert np.max(np.abs(causal["u_c_n"] - trace["u_c_n"])) > 0.1
 
 
+@pytest.mark.timing
 def test_free_running_paper_neutral_matches_offline_figures(tmp_path, offline_neutral):
     """On the clock at speedup 20: the same figures within what sampling can change.
 
@@ -209,7 +210,9 @@ def test_heartbeat_loss_failsafe(procs, tmp_path):
 def test_max_depth_failsafe_surfaces_and_recovers_with_hysteresis(procs, tmp_path):
     port = sitl.free_udp_port()
     procs.vehicle(port, "--initial-depth", "7", "--speedup", "10")
-    cfg = bridge_cfg(tmp_path, port, setpoint={"source": "fixed", "depth_m": 7.0},
+    # The vehicle starts deeper (7 m) than the limit (6 m); the setpoint range stays inside the limit
+    # (a [setpoint] max_m deeper than [failsafe] max_depth_m is refused at load).
+    cfg = bridge_cfg(tmp_path, port, setpoint={"source": "fixed", "depth_m": 5.0, "max_m": 6.0},
                      failsafe={"max_depth_m": 6.0, "max_depth_hysteresis_m": 0.5, "recovery_s": 1.0,
                                "surface_pwm_pct": -50})
     b = procs.bridge(cfg, "--speedup", "10", "--duration", "40")
@@ -275,21 +278,29 @@ def test_param_list_and_set_round_trip(procs, tmp_path, mav_client):
     assert "param CTL_K_PI" in procs.log("bridge") and "refused" in procs.log("bridge")
 
 
-def test_mavlink_setpoint_is_used_and_clamped(procs, tmp_path, mav_client):
+def test_mavlink_setpoint_is_used_and_refused_out_of_range_or_from_a_stranger(procs, tmp_path, mav_client):
     port, gport = sitl.free_udp_port(), sitl.free_udp_port()
     procs.vehicle(port, "--initial-depth", "2", "--speedup", "5")
     cfg = bridge_cfg(tmp_path, port, setpoint={"source": "mavlink", "depth_m": 2.0, "max_m": 8.0},
                      mavlink={"gcs_endpoint": f"udpin:127.0.0.1:{gport}"})
     b = procs.bridge(cfg, "--speedup", "5", "--duration", "12")
-    gcs = mav_client(f"udpout:127.0.0.1:{gport}")
+    gcs = mav_client(f"udpout:127.0.0.1:{gport}")                 # 255/190: the setpoints' named sender
+    stranger = mav_client(f"udpout:127.0.0.1:{gport}", sysid=42, compid=190)
     assert wait_daemon(gcs) is not None
-    for z in (4.0, 4.0, 30.0, 30.0):
-        gcs.mav.set_position_target_local_ned_send(0, 255, 191, mavlink.MAV_FRAME_LOCAL_NED, 0b110111111011,
-                                                   0, 0, z, 0, 0, 0, 0, 0, 0, 0, 0)
-        time.sleep(0.4)
+
+    def send(c, z):
+        c.mav.set_position_target_local_ned_send(0, 255, 191, mavlink.MAV_FRAME_LOCAL_NED, 0b110111111011,
+                                                 0, 0, z, 0, 0, 0, 0, 0, 0, 0, 0)
+    send(gcs, 4.0)
+    assert sitl.wait_for(lambda: "setpoint from mavlink: 4.00 m" in procs.log("bridge"), 20), procs.log("bridge")
+    for z in (30.0, 1e38, -1.0):
+        send(gcs, z)
+    assert sitl.wait_for(lambda: "refused: outside [setpoint] min_m..max_m = 0..8 m" in procs.log("bridge"), 20)
+    send(stranger, 6.0)
+    assert sitl.wait_for(lambda: "ignored a setpoint from 42/190" in procs.log("bridge"), 20), procs.log("bridge")
     assert wait_exit(b, 15) == 0
     sp = sitl.read_trace(tmp_path / "bridge.csv")["setpoint_m"]
-    assert sp[0] == 2.0 and 4.0 in sp and sp[-1] == 8.0 and sp.max() == 8.0
+    assert sp[0] == 2.0 and sp[-1] == 4.0 and sp.max() == 4.0
 
 
 def test_sigterm_sends_neutral_and_exits_zero(procs, tmp_path, mav_client):
@@ -366,7 +377,8 @@ def test_depth_sources_and_servo_ballast(procs, tmp_path, source):
     assert tr["depth_m"][0] == pytest.approx(3.0, abs=2e-3)
     assert abs(tr["depth_m"][-1] - 4.0) < 0.6            # it went down towards 4 m
     log = procs.log("bridge")
-    assert "no COMMAND_ACK" not in log and "refused" not in log
+    told = log.split("INFO    stopped (")[0]          # the log before the final statistics' counter names
+    assert "no COMMAND_ACK" not in told and "refused" not in told
 
 
 def test_denied_ballast_commands_are_reported(procs, tmp_path):
@@ -394,7 +406,8 @@ def test_bad_config_gives_one_line_error_and_exit_2(tmp_path):
     assert r.returncode == 2 and "no such config file" in r.stderr
 
 
-def test_busy_port_and_malformed_endpoint_give_exit_3(tmp_path):
+def test_busy_port_gives_exit_3_and_malformed_endpoint_exit_2(tmp_path):
+    """A port taken is the machine's state (exit 3); an endpoint of no known form is the file's (exit 2)."""
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     s.bind(("127.0.0.1", 0))
     try:
@@ -405,6 +418,6 @@ def test_busy_port_and_malformed_endpoint_give_exit_3(tmp_path):
         s.close()
     f = sitl.write_config(tmp_path / "b.toml", mavlink={"endpoint": "udpout:127.0.0.1"})
     r = _run_cli("run", "--config", str(f))
-    assert r.returncode == 3 and "malformed" in r.stderr
+    assert r.returncode == 2 and "[mavlink] endpoint = 'udpout:127.0.0.1': expected udpout:HOST:PORT" in r.stderr
     r = _run_cli("check", "--config", str(sitl.DEFAULT_BRIDGE_FILE))
     assert r.returncode == 0 and "ok" in r.stdout

@@ -18,10 +18,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from bridge.daemon import Daemon
+from bridge.daemon import SETPOINT_EVENT_S, Daemon
 from bridge.daemon_config import DaemonConfig
 from bridge.depth import DepthValidator
 from bridge.setpoint import Setpoint
+from bridge.ratelog import RateGate
 from bridge.zenoh_config import COMMANDS, MAX_COMMAND_BYTES, CommandError, parse_command
 from bridge.zenoh_transport import COMMAND_QUEUE, ZenohTransport
 from tests.test_zenoh_helpers import CONFIG, daemon_config, loopback
@@ -219,6 +220,7 @@ class LoopStandIn:
     """The parts of the Daemon the command path uses, with the Daemon's own external_setpoint."""
 
     external_setpoint = Daemon.external_setpoint
+    _refuse_setpoint = Daemon._refuse_setpoint
     event = Daemon.event
 
     def __init__(self, cfg):
@@ -228,6 +230,8 @@ class LoopStandIn:
         self.validator = DepthValidator(d["min_m"], d["max_m"], d["max_rate_m_s"], d["timeout_s"])
         self.transports = []
         self.last_setpoint_m = cfg["setpoint"]["depth_m"]
+        self.setpoints_accepted = self.setpoints_refused = 0
+        self._input_gate = RateGate(SETPOINT_EVENT_S)
 
 
 @pytest.fixture(scope="module")

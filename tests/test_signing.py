@@ -103,6 +103,7 @@ def test_the_simulated_vehicle_can_require_signed_commands(procs, tmp_path, daem
     cfg = bridge_cfg(tmp_path, port, **over)
     b = procs.bridge(cfg, "--speedup", "5", "--duration", "20", "--stats", str(tmp_path / "stats.json"))
     assert b.wait(30) == 0, procs.log("bridge")
+    assert procs.procs[0].wait(60) == 0, procs.log("vehicle")      # its own --duration, however loaded
     v = json.loads((tmp_path / "vehicle.json").read_text())
     c = v["counters"]
     tr = sitl.read_trace(tmp_path / "vehicle.csv")

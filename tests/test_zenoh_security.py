@@ -59,13 +59,17 @@ def test_setpoint_accepted_only_from_the_authenticated_authorised_user(commanded
     col, vehicle_ep, router_ep = c["col"], f"tcp/127.0.0.1:{c['pv']}", f"tcp/127.0.0.1:{c['pr']}"
     pw = lambda name: str(c["tmp"] / name)                                  # noqa: E731
     assert _setpoint_now(col) == 3.0
-    # The operator, authenticated, straight to the vehicle: accepted, clamped to [setpoint] max_m, applied.
+    # The operator, authenticated, straight to the vehicle: beyond [setpoint] max_m refused (never
+    # clamped), inside it accepted and applied.
     r = run_watch("setpoint", "auv1", "12", "--connect", vehicle_ep, "--user", "shore", "--password-file", pw("shore.pw"))
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert "auv1 setpoint: REFUSED (setpoint 12 m from zenoh refused: outside [setpoint] min_m..max_m" in r.stdout
+    r = run_watch("setpoint", "auv1", "7", "--connect", vehicle_ep, "--user", "shore", "--password-file", pw("shore.pw"))
     assert r.returncode == 0, r.stdout + r.stderr
-    assert "auv1 setpoint: accepted (clamped); setpoint in force 8.00 m" in r.stdout
-    assert _wait_setpoint(col, 8.0), "the accepted setpoint is not in the telemetry"
+    assert "auv1 setpoint: accepted (ok); setpoint in force 7.00 m" in r.stdout
+    assert _wait_setpoint(col, 7.0), "the accepted setpoint is not in the telemetry"
     ev = [e for e in col.records("events") if e["event"] == "setpoint"]
-    assert ev and "setpoint 8.00 m from zenoh (clamped from 12.00" in ev[-1]["text"]
+    assert ev and "setpoint 7.00 m from zenoh" in ev[-1]["text"]
     # No credentials, a wrong password: the vehicle refuses the link itself.
     r = run_watch("setpoint", "auv1", "1", "--connect", vehicle_ep)
     assert r.returncode == 3 and "no Zenoh session" in r.stderr, r.stdout + r.stderr
@@ -81,12 +85,12 @@ def test_setpoint_accepted_only_from_the_authenticated_authorised_user(commanded
                   "--json")
     assert r.returncode == 0, r.stderr
     z = json.loads(r.stdout)["counters"]["transports"]["zenoh"]
-    assert z["commands_received"] == 1 and z["commands_applied"] == 1 and z["commands_refused"] == {}
+    assert z["commands_received"] == 2 and z["commands_applied"] == 1          # the operator's two
     # Through the shore router (unauthenticated there): the vehicle did not authenticate the sender: refused.
     r = run_watch("setpoint", "auv1", "1", "--connect", router_ep, "--timeout", "1.5")
     assert r.returncode == 4, r.stdout + r.stderr
     time.sleep(0.3)
-    assert _setpoint_now(col) == 8.0
+    assert _setpoint_now(col) == 7.0
     # The operator again: an in-range setpoint, answered "ok" with the setpoint in force.
     r = run_watch("set", "auv1", "5.5", "--connect", vehicle_ep, "--user", "shore", "--password-file", pw("shore.pw"),
                   "--json")
