@@ -23,11 +23,12 @@ demo: $(STAMP)
 scenarios: $(STAMP)
 	$(VENV)/bin/depth-sim scenario --all --out $(OUT)
 
-# The tests that judge the machine's timing run alone, after the rest has run on workers.
+# The tests that judge the machine's timing run first and alone, on a quiet machine; then the
+# rest on several workers.
 TEST_WORKERS ?= 3
 test: $(STAMP)
-	$(PY) -m pytest -q -n $(TEST_WORKERS) -m 'not timing'
 	$(PY) -m pytest -q -m timing
+	$(PY) -m pytest -q -n $(TEST_WORKERS) -m 'not timing'
 
 bench: $(STAMP)
 	$(PY) bench/run.py --out $(OUT)/bench

@@ -314,9 +314,11 @@ def is_default_vehicle(cell: Cell) -> bool:
 
 
 def run_grid(cells: list[Cell], controllers: list[str], workers: int = 2, keep_traces=is_default_vehicle,
-             progress=None) -> dict:
-    """Every controller in every cell.  Returns {"results": [...], "traces": {(name, key): trace}}."""
-    jobs = [(name, cell, bool(keep_traces(cell))) for cell in cells for name in controllers]
+             progress=None, needs=None) -> dict:
+    """Every controller in every cell (or, with ``needs(name, cell)``, where it says so).
+    Returns {"results": [...], "traces": {(name, key): trace}}."""
+    jobs = [(name, cell, bool(keep_traces(cell))) for cell in cells for name in controllers
+            if needs is None or needs(name, cell)]
     # long runs first, so the two workers finish together
     jobs.sort(key=lambda j: -j[1].duration_s)
     results, traces = [], {}

@@ -369,7 +369,14 @@ def headline():
              Cell("trim", 66.0, 15.8, "integrating", 0.1, 0.05)]
     names = ["paper", "thrusters-only", "ardusub", "model-ff", "adaptive", "matched", "filtered", "scheduled",
              "preview"]
-    return run_grid(cells, names, workers=2, keep_traces=lambda c: False)["results"]
+    # Only the runs the two tests read: the paper's hold on the leaky tank, the thrusters' on the
+    # integrating one at 5 g (trims are 2400 s each, most of the work).
+    read = {"paper": "trim/leaky/M66/b15.8/trim5g/off+5g", "thrusters-only": "trim/integrating/M66/b15.8/trim5g/off+5g",
+            "ardusub": "trim/integrating/M66/b15.8/trim5g/off+5g"}
+
+    def needs(name, c):
+        return c.scenario == "profile" or name not in read or c.key.startswith(read[name])
+    return run_grid(cells, names, workers=2, keep_traces=lambda c: False, needs=needs)["results"]
 
 
 def _f(results, name, key_start):

@@ -420,3 +420,21 @@ def test_a_second_daemon_for_the_same_vehicle_is_refused_and_the_first_flies_on(
     # Once the first is gone, its lock is: a new daemon takes over.
     third = procs.bridge(cfg, "--speedup", "2", "--duration", "4", name="bridge3")
     assert third.wait(60) == 0, procs.log("bridge3")
+
+
+def test_the_instance_lock_is_exclusive_names_its_holder_and_leaves_no_file(tmp_path):
+    from bridge.instance_lock import AlreadyRunning, InstanceLock
+    a, b = InstanceLock("mavlink udpout:127.0.0.1:1 system 1", tmp_path), InstanceLock(
+        "mavlink udpout:127.0.0.1:1 system 1", tmp_path)
+    other = InstanceLock("mavlink udpout:127.0.0.1:2 system 1", tmp_path)
+    a.acquire()
+    other.acquire()                                  # another vehicle: its own lock
+    with pytest.raises(AlreadyRunning, match=f"pid {os.getpid()}, mavlink udpout:127.0.0.1:1 system 1"):
+        b.acquire()
+    a.release()
+    assert not a.path.exists()
+    b.acquire()                                      # free again once released
+    assert b.path.exists()
+    b.release()
+    other.release()
+    assert list(tmp_path.iterdir()) == []

@@ -198,8 +198,11 @@ def test_bias_compensation_takes_the_noise_out_of_the_mass():
 @pytest.fixture(scope="module")
 def default_grid():
     cells = make_grid()
+    # thrusters-only is the reference on the profile alone (goal_checks): not flown in trim cells,
+    # which are 2400 s each and most of the work.
     return cells, run_grid(cells, ["paper", "thrusters-only", RECOMMENDED], workers=2,
-                           keep_traces=lambda c: False)["results"]
+                           keep_traces=lambda c: False,
+                           needs=lambda name, c: name != "thrusters-only" or c.scenario == "profile")["results"]
 
 
 def test_the_recommended_set_meets_the_goal_on_the_default_grid(default_grid):
