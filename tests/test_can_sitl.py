@@ -102,7 +102,7 @@ def _rms(tr, t0, t1):
 
 @pytest.mark.timing
 def test_paper_neutral_over_can_matches_the_offline_figures(tmp_path):
-    """Over the CAN hub at speedup 30, against the offline run of the same scenario.
+    """Over the CAN hub at speedup 20 (as over MAVLink), against the offline run of the same scenario.
 
     Bounds: the ramp's RMS error (100-200 s) within 10 %, the maximum error within
     15 %, the thruster impulse within 25 % (as over MAVLink).  The whole run's RMS
@@ -110,18 +110,19 @@ def test_paper_neutral_over_can_matches_the_offline_figures(tmp_path):
     whose phase moves with a few ms of sampling jitter, which changes that
     segment's RMS by up to 40 % over CAN and over MAVLink alike (measured: total
     RMS 0.84-1.05 of offline over CAN, 0.86-0.92 over MAVLink, ramp 0.98-1.00).
-    At 30x one mission second is 33 ms of wall time, so the depth timeout is
-    5 s here and the heartbeat's 10 s (167 and 333 ms of wall time; with 2 s,
-    67 ms, a full suite on this 2-core VM once had some ticks in failsafe,
-    which 3 runs of the test alone never did): this test is about the
-    figures, the failsafe tests are elsewhere.
+    At 30x (3.3 ms a tick) the vehicle's physics, its hub and the daemon
+    together took this 2-core machine's whole time, and ticks and frames were
+    lost in about one run in three; 20x leaves room.  One mission second is
+    50 ms of wall time, so the depth timeout is 5 s here and the heartbeat's
+    10 s (250 and 500 ms of wall time): this test is about the figures, the
+    failsafe tests are elsewhere.
     """
     vp, cp = load_vehicle()
     port = sitl.free_tcp_port()
     extra = {"mavlink": {"endpoint": ""}, "depth": {"source": "CAN", "timeout_s": 5.0},
              "failsafe": {"heartbeat_timeout_s": 10.0},
              "outputs": {"actuators": "can"}, "can": {"port": port}}
-    trace, summary, (brc, vrc) = fly(tmp_path, "paper-neutral", speedup=30.0, quiet=True, extra_bridge=extra,
+    trace, summary, (brc, vrc) = fly(tmp_path, "paper-neutral", speedup=20.0, quiet=True, extra_bridge=extra,
                                      vehicle_args=["--can", "--can-hub", str(port)])
     assert (brc, vrc) == (0, 0)
     assert summary["can"]["thruster_received"] > 2800
