@@ -13,7 +13,7 @@ memory and CPU time of both processes are read from /proc.  At the end:
   vehicle's in-flight messages are bounded by its link model.
 
 Used by ``make bench`` (section "soak", 3 simulated hours) and by
-tests/test_soak.py (30 simulated minutes).  Alone:
+tests/test_soak.py (20 simulated minutes).  Alone:
     .venv/bin/python bench/soak.py --hours 3 --speedup 60
 """
 from __future__ import annotations

@@ -361,6 +361,7 @@ def test_stream_sends_the_newest_delayed_reading_stamped_at_send_time(vehicle, c
 
 # --- (4) overrides and the pilot-input failsafe -------------------------------------------------
 
+@pytest.mark.timing                    # windows of a few hundred wall milliseconds: run alone
 def test_override_held_after_rc_override_time(vehicle, client, tmp_path):
     v = vehicle("--speedup", "5", "--initial-depth", "5", "--config", config_with(tmp_path, fs_pilot_input=0))
     c = client(v.port)
@@ -403,6 +404,7 @@ def test_pilot_input_failsafe_neutral_and_disarm(vehicle, client):
     assert not ap.is_armed(hb.base_mode) and hb.system_status == M.MAV_STATE_CRITICAL
 
 
+@pytest.mark.timing                    # windows of a few hundred wall milliseconds: run alone
 def test_old_model_neutral_on_override_timeout(vehicle, client, tmp_path):
     """The old switches: armed at boot, sensor-rate streams, neutral after override_timeout_s."""
     summary = tmp_path / "s.json"
@@ -482,6 +484,7 @@ def test_gcs_failsafe_depth_hold_set_by_parameter(vehicle, client, tmp_path):
 
 # --- (6) MANUAL_CONTROL ------------------------------------------------------------------------------
 
+@pytest.mark.timing                    # windows of a few hundred wall milliseconds: run alone
 def test_manual_control_rewrites_channel3(vehicle, client):
     v = vehicle()
     c = client(v.port)
