@@ -351,8 +351,7 @@ class UdpPeer:
         self.peers: dict[tuple[str, int], float] = {}     # address -> last heard (monotonic)
         self.foreign = 0                    # datagrams from another address, dropped unread
         self.last_foreign: tuple[str, int] | None = None
-        self.locks = 0                      # peers taken (1 normally; more: re-locks, more ground stations)
-        self.rcvbuf_bytes = _grow_rcvbuf(self.sock)
+        _grow_rcvbuf(self.sock)
         self._buf = bytearray(UDP_MAX_DATAGRAM)   # read into, so a dropped datagram allocates nothing
         self._view = memoryview(self._buf)
         conn.clients = set()                # pymavlink writes to these alone
@@ -374,7 +373,6 @@ class UdpPeer:
 
     def _take(self, addr) -> None:
         self.peers[addr] = time.monotonic()
-        self.locks += 1
         self.conn.clients = set(self.peers)
         self.conn.clients_last_alive = dict.fromkeys(self.peers, math.inf)   # never expired by pymavlink
 
@@ -438,9 +436,9 @@ class UdpPeer:
         return stalest
 
 
-def _grow_rcvbuf(sock) -> int:
+def _grow_rcvbuf(sock) -> None:
     """Ask for RCVBUF_BYTES of receive buffer (SO_RCVBUFFORCE where allowed, else up to the
-    system's rmem_max); returns what the kernel granted (it reports double the asked size)."""
+    system's rmem_max)."""
     for opt in (getattr(socket, "SO_RCVBUFFORCE", None), socket.SO_RCVBUF):
         if opt is None:
             continue
@@ -449,10 +447,6 @@ def _grow_rcvbuf(sock) -> int:
             break
         except OSError:
             continue
-    try:
-        return sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
-    except OSError:
-        return 0
 
 
 def decode_datagram(conn, data, wanted: frozenset[int] | None = None, post: bool = True,

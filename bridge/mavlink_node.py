@@ -27,11 +27,10 @@ from .config import ConfigError
 from .depth import DepthValidator
 from .transports import ActuatorSink, Transport
 from .mavlink_link import (RC_IGNORE, ArrivalClock, FastDecoder, SigningKeyError, UdpPeer, ballast_to_relays,
-                           ballast_to_servo_us, connect, decode_datagram, enable_rx_stamps, is_datagram,
+                           ballast_to_servo_us, connect, decode_datagram, enable_rx_stamps, frame_msgid, is_datagram,
                            last_rx_realtime_s, link_fd, load_signing_key, looks_like_mavlink, mavlink, msg_ids,
                            override_channels, pressure_to_depth_m, pwm_pct_to_us, relative_alt_to_depth_m,
                            setup_signing, vfr_alt_to_depth_m)
-from .mavlink_link import frame_msgid
 from .ratelog import RateLimitedLog
 
 log = logging.getLogger("depth-bridge")

@@ -31,10 +31,6 @@ class RateGate:
         self._last[kind] = now
         return True, self._held.pop(kind, 0), (0.0 if last is None else now - last)
 
-    def held(self, kind: str) -> int:
-        """How many of this kind are held back now (not yet told)."""
-        return self._held.get(kind, 0)
-
 
 class RateLimitedLog:
     def __init__(self, logger: logging.Logger, period_s: float = 10.0, clock=time.monotonic):
@@ -57,6 +53,3 @@ class RateLimitedLog:
 
     def info(self, kind: str, msg: str, *args) -> bool:
         return self.log(logging.INFO, kind, msg, *args)
-
-    def held(self, kind: str) -> int:
-        return self.gate.held(kind)

@@ -111,8 +111,8 @@ def test_paper_neutral_over_can_matches_the_offline_figures(tmp_path):
     segment's RMS by up to 40 % over CAN and over MAVLink alike (measured: total
     RMS 0.84-1.05 of offline over CAN, 0.86-0.92 over MAVLink, ramp 0.98-1.00).
     At 30x (3.3 ms a tick) the vehicle's physics, its hub and the daemon
-    together took this 2-core machine's whole time, and ticks and frames were
-    lost in about one run in three; 20x leaves room.  One mission second is
+    together can take a 2-core machine's whole time, and ticks and frames are
+    lost; 20x leaves room.  One mission second is
     50 ms of wall time, so the depth timeout is 5 s here and the heartbeat's
     10 s (250 and 500 ms of wall time): this test is about the figures, the
     failsafe tests are elsewhere.

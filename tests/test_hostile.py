@@ -15,9 +15,7 @@ import random
 import re
 import signal
 import socket
-import subprocess
 import sys
-import threading
 import time
 
 import pytest
@@ -36,7 +34,8 @@ ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED | mavlink.MAV_MODE_FLAG_CUSTOM_MODE_E
 
 
 def make_node(tmp_path, endpoint, **sections):
-    cfg = DaemonConfig(sitl.write_config(tmp_path / "b.toml", mavlink={"endpoint": endpoint}, **sections))
+    sections["mavlink"] = {"endpoint": endpoint, **sections.get("mavlink", {})}
+    cfg = DaemonConfig(sitl.write_config(tmp_path / "b.toml", **sections))
     clock = Clock()
     validator = DepthValidator(-1.0, 300.0, 3.0, 1.0)
     return MavlinkNode(cfg, validator, clock.now, from_monotonic=clock.from_monotonic), validator, clock
@@ -158,12 +157,7 @@ def test_a_configured_peer_is_the_only_one_ever_heard(tmp_path):
     ap = connect(f"udpout:127.0.0.1:{port}", 1, 1)
     ap.mav.heartbeat_send(0, 0, 0, 0, 0)             # binds its port, so it can be named
     ap_port = ap.port.getsockname()[1]
-    node, validator, _ = make_node(tmp_path, f"udpin:127.0.0.1:{port}")
-    node.close()
-    cfg = sitl.write_config(tmp_path / "p.toml", mavlink={"endpoint": f"udpin:127.0.0.1:{port}",
-                                                          "peer": f"127.0.0.1:{ap_port}"})
-    clock = Clock()
-    node = MavlinkNode(DaemonConfig(cfg), validator, clock.now, from_monotonic=clock.from_monotonic)
+    node, _, _ = make_node(tmp_path, f"udpin:127.0.0.1:{port}", mavlink={"peer": f"127.0.0.1:{ap_port}"})
     other = connect(f"udpout:127.0.0.1:{port}", 1, 1)
     try:
         heartbeat(other)
