@@ -462,6 +462,9 @@ class Daemon:
     def _run_clocked(self) -> None:
         clock, T = self.clock, self.period_s
         k = 0
+        # With --duration, the last tick is the one at the duration: a stall across the end
+        # skips only the ticks that were due, never past it.
+        k_last = None if self.duration_s is None else round(self.duration_s / T)
         next_hb = 0.0
         while self.running:
             deadline = k * T
@@ -475,6 +478,8 @@ class Daemon:
             late = now - deadline
             if late > T:                       # missed one or more deadlines: count, skip, no burst
                 missed = int(late // T)
+                if k_last is not None:
+                    missed = min(missed, max(k_last - k, 0))
                 self.overruns += 1
                 self.skipped_ticks += missed
                 k += missed
