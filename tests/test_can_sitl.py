@@ -187,6 +187,7 @@ def test_depth_stream_stopping_on_can_enters_the_failsafe_and_recovers(procs, tm
     assert "failsafe entered: heartbeat_lost" not in log            # the status frames kept coming
 
 
+@pytest.mark.timing          # the outage and the reconnect backoffs are wall time; recovery judged in mission time
 def test_hub_killed_and_restarted_daemon_and_vehicle_reconnect(procs, tmp_path):
     port = sitl.free_tcp_port()
     hub = procs.start(["-m", "sim.cli", "can-hub", "--port", str(port)], "hub")
