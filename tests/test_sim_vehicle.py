@@ -495,6 +495,8 @@ def test_manual_control_rewrites_channel3(vehicle, client):
     assert c.wait_for(lambda m: m.get_type() == "RC_CHANNELS" and m.chan3_raw == 1580, 3.0,
                       keepalive=lambda: c.override(1580))
     # a joystick and the companion at once, each at its own rate: channel 3 alternates between them
+    # (RC_CHANNELS at 50 Hz, faster than the writers alternate, so no aliasing shows one value only)
+    c.interval("RC_CHANNELS", 20_000)
     n = [0]
 
     def both():
