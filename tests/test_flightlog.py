@@ -15,6 +15,7 @@ pytestmark = pytest.mark.integration
 MAVLOGDUMP = Path(sys.executable).parent / "mavlogdump.py"
 
 
+@pytest.mark.timing        # one record per 0.1 s with no gap: a tick skipped by a loaded machine is a gap
 def test_flight_log_survives_sigkill_and_tlog_reads_with_mavlogdump(procs, tmp_path):
     port = sitl.free_udp_port()
     procs.vehicle(port, "--initial-depth", "3", "--speedup", "5")
@@ -59,10 +60,12 @@ def test_flight_log_rotates_by_size(procs, tmp_path):
     logdir = tmp_path / "flight"
     cfg = bridge_cfg(tmp_path, port, setpoint={"source": "fixed", "depth_m": 4.0},
                      log={"max_bytes": 20000})
-    b = procs.bridge(cfg, "--speedup", "10", "--duration", "60", "--log-dir", str(logdir))
+    b = procs.bridge(cfg, "--speedup", "10", "--duration", "60", "--log-dir", str(logdir),
+                     "--stats", str(tmp_path / "stats.json"))
     assert b.wait(20) == 0
     files = sorted(logdir.glob("flight-*.jsonl"))
     assert len(files) >= 3
     assert all(f.stat().st_size <= 20000 + 300 for f in files)       # one line of slack
     n = sum(1 for f in files for line in f.read_text().splitlines() if '"type":"tick"' in line)
-    assert n == pytest.approx(600, abs=15)                            # every tick, none lost in rotation
+    ran = json.loads((tmp_path / "stats.json").read_text())["ticks"]
+    assert n == ran and ran >= 0.9 * 600, (n, ran)                    # every tick run, none lost in rotation
