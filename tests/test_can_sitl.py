@@ -105,11 +105,11 @@ def test_paper_neutral_over_can_matches_the_offline_figures(tmp_path):
     """Over the CAN hub at speedup 20 (as over MAVLink), against the offline run of the same scenario.
 
     Bounds: the ramp's RMS error (100-200 s) within 20 %, the maximum error within
-    15 %, the thruster impulse within 25 % (as over MAVLink).  The whole run's RMS
-    gets 20 %: in the 1 m hold the quantised thrusters settle into a limit cycle
-    whose phase moves with a few ms of sampling jitter, which changes that
-    segment's RMS by up to 40 % over CAN and over MAVLink alike (measured: total
-    RMS 0.84-1.05 of offline over CAN, 0.86-0.92 over MAVLink, ramp 0.98-1.00).
+    15 %, the thruster impulse within 25 % (as over MAVLink).  After the ramp the
+    vehicle coasts to rest wherever the thruster demand falls below half a PWM
+    step (a 0.48 m dead zone), and where depends on a few ms of sampling jitter:
+    the whole run's RMS may come out well under the offline run's, so it is held
+    only to at most 20 % over it, and the final error to the dead zone.
     At 30x (3.3 ms a tick) the vehicle's physics, its hub and the daemon
     together can take a 2-core machine's whole time, and ticks and frames are
     lost; 20x leaves room.  One mission second is
@@ -134,7 +134,8 @@ def test_paper_neutral_over_can_matches_the_offline_figures(tmp_path):
     # out more than 10 % under the offline one (the CAN depth's phase against the ticks), as it
     # did on main before the hostile-world work too; never over.
     assert _rms(trace, 100, 200) == pytest.approx(_rms(offline.trace, 100, 200), rel=0.20)
-    assert live["rms_error_m"] == pytest.approx(off["rms_error_m"], rel=0.20)
+    assert live["rms_error_m"] <= 1.20 * off["rms_error_m"]
+    assert abs(live["final_error_m"]) < 0.48
     assert live["max_abs_error_m"] == pytest.approx(off["max_abs_error_m"], rel=0.15)
     assert live["thruster_impulse_n_s"] == pytest.approx(off["thruster_impulse_n_s"], rel=0.25)
 

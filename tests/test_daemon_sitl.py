@@ -95,8 +95,8 @@ def test_free_running_paper_neutral_matches_offline_figures(tmp_path, offline_ne
     works (the ramp, 100-200 s) the error follows the offline run closely:
     ramp RMS within 10 %.  After the ramp the vehicle coasts to rest wherever
     the thruster demand falls below half a PWM step (a 0.48 m dead zone), and
-    where exactly depends on those milliseconds: whole-run RMS within 20 %,
-    thruster impulse within 25 % (it counts PWM steps, which can shift by one),
+    where exactly depends on those milliseconds: whole-run RMS at most 20 % over
+    the offline run's (resting nearer the setpoint makes it smaller), thruster impulse within 25 % (it counts PWM steps, which can shift by one),
     and the final error inside the dead zone.
     """
     vp, cp = load_vehicle()
@@ -112,7 +112,7 @@ def test_free_running_paper_neutral_matches_offline_figures(tmp_path, offline_ne
         m = (t >= 100.0) & (t <= 200.0) & np.isfinite(tr["depth_m"])
         return float(np.sqrt(np.mean((tr["setpoint_m"][m] - tr["depth_m"][m]) ** 2)))
     assert ramp_rms(trace, trace["t_s"][0]) == pytest.approx(ramp_rms(offline_neutral.trace, 0.0), rel=0.10)
-    assert live["rms_error_m"] == pytest.approx(off["rms_error_m"], rel=0.20)
+    assert live["rms_error_m"] <= 1.20 * off["rms_error_m"]
     assert live["max_abs_error_m"] == pytest.approx(off["max_abs_error_m"], rel=0.15)
     assert live["thruster_impulse_n_s"] == pytest.approx(off["thruster_impulse_n_s"], rel=0.25)
     assert abs(live["final_error_m"]) < 0.48

@@ -443,7 +443,7 @@ def test_old_model_neutral_on_override_timeout(vehicle, client, tmp_path):
     s = json.loads(summary.read_text())
     assert s["counters"]["ignored"]["rc_override_wrong_sysid"] > 0
     assert s["counters"]["overrides_received"] > 0 and s["counters"]["override_timeouts"] == 1
-    assert s["applied"]["pwm_cmd"] == 0 and s["armed"] is True
+    assert s["applied"]["pwm_cmd"] == 0 and s["armed"] is True, v.stderr()[-3000:]
     assert "no RC override" in v.stderr()
 
 
