@@ -31,6 +31,7 @@ from typing import Any, Callable
 
 from .config import CONFIG_DIR, ConfigError
 from .mavlink_link import EndpointError
+from .ratelog import RateLimitedLog
 
 log = logging.getLogger("depth-bridge.can")
 # python-can's socketcand client warns on every split TCP read ("Got incomplete message").
@@ -263,17 +264,37 @@ class RxChecker:
 
     error_frame, remote_frame, unknown_id, foreign_sender (a frame this node
     sends, from another node), dlc, decode, range (a signal outside its DBC
-    [min|max] or not one of its VAL_ choices), counter_repeat, counter_stale.
+    [min|max] or not one of its VAL_ choices), counter_repeat, counter_stale,
+    two_senders.
 
     Counters: a step of 1 is normal, 2 up to half the counter's range counts
     the frames between as lost (the frame is taken), 0 is a repeated frame and
     a step back (more than half the range) a stale one; both are refused.  After
     ``resync_s`` without any frame of that ID the next one starts afresh.
+
+    Two senders on one ID.  Counters are not authentication, but one sender's
+    counter never steps back from one frame to the next (a restart does so
+    once; a lost frame steps forward; a frozen sender repeats the very same
+    frame).  Two interleaved sequences, whatever their offset d, step by d and
+    1 - d in turn, and one of the two is a step back or the same counter with
+    other data.  When ``conflict_steps`` of the last ``conflict_window`` frames
+    of an ID stepped back or repeated the counter with other data (from the
+    frame before, accepted or not), the ID is in conflict: every frame of it is
+    refused (``two_senders``) until ``conflict_clear_s`` pass without such a
+    step.  ``conflicts`` holds the roles in conflict now.
     """
 
-    def __init__(self, cmap: CanMap, rx_roles: tuple[str, ...], tx_roles: tuple[str, ...], resync_s: float = 1.0):
+    def __init__(self, cmap: CanMap, rx_roles: tuple[str, ...], tx_roles: tuple[str, ...], resync_s: float = 1.0,
+                 conflict_steps: int = 3, conflict_window: int = 16, conflict_clear_s: float = 5.0):
         self.map = cmap
         self.resync_s = resync_s
+        self.conflict_steps = conflict_steps
+        self.conflict_window = conflict_window
+        self.conflict_clear_s = conflict_clear_s
+        self._raw: dict[tuple[int, bool], tuple[int, float, bytes]] = {}  # the last frame: counter, time, data
+        self._broken: dict[tuple[int, bool], collections.deque] = {}    # per frame: it stepped back
+        self._conflict_t: dict[tuple[int, bool], float] = {}     # ID in conflict: its last broken step
+        self.conflicts: set[str] = set()
         self._by_id: dict[tuple[int, bool], Any] = {(m.frame_id, bool(m.is_extended_frame)): m
                                                     for m in cmap.db.messages}
         self._rx: dict[tuple[int, bool], FrameSpec] = {}
@@ -320,6 +341,7 @@ class RxChecker:
                 raise BadFrame("range", f"{m.name}.{s.name} = {v!r} is none of its choices "
                                         f"{dict(s.choices)}", spec.role)
         c = int(values[spec.counter.name])
+        self._track_steps(key, spec, c, data, t_s)
         prev = self._last.get(key)
         lost = 0
         if prev is not None and t_s - prev[1] <= self.resync_s:
@@ -332,7 +354,32 @@ class RxChecker:
                 raise BadFrame("counter_stale", f"{m.name} counter {c} after {prev[0]}: stale frame", spec.role)
             lost = step - 1
         self._last[key] = (c, t_s)
+        since = self._conflict_t.get(key)
+        if since is not None:
+            if t_s - since <= self.conflict_clear_s:
+                raise BadFrame("two_senders", f"{m.name} ({ident}) has two senders: its counters repeat or step "
+                                              f"back; refused until {self.conflict_clear_s:g} s without that",
+                               spec.role)
+            del self._conflict_t[key]
+            self.conflicts.discard(spec.role)
         return spec.role, values, lost
+
+    def _track_steps(self, key: tuple[int, bool], spec: FrameSpec, c: int, data: bytes, t_s: float) -> None:
+        """Each frame's counter step from the frame before it, whatever was done with that one."""
+        prev = self._raw.get(key)
+        self._raw[key] = (c, t_s, data)
+        d = self._broken.get(key)
+        if d is None:
+            d = self._broken[key] = collections.deque(maxlen=self.conflict_window)
+        if prev is None or t_s - prev[1] > self.resync_s:
+            d.clear()
+            return
+        step = (c - prev[0]) % spec.modulo
+        broken = step > spec.modulo // 2 or (step == 0 and data != prev[2])
+        d.append(broken)
+        if broken and (key in self._conflict_t or sum(d) >= self.conflict_steps):
+            self._conflict_t[key] = t_s
+            self.conflicts.add(spec.role)
 
 
 # --- opening a bus ---------------------------------------------------------------------
@@ -512,7 +559,7 @@ class CanLink:
         self._threads: list[threading.Thread] = []
         self._lost_at: float | None = None
         self._attempts = 0
-        self._logged: set[str] = set()
+        self._warn = RateLimitedLog(self.log)     # per kind: at once, then at most every 10 s
         self.connected = threading.Event()
 
     # -- life cycle -------------------------------------------------------------------
@@ -573,10 +620,8 @@ class CanLink:
         return out
 
     # -- threads ----------------------------------------------------------------------------
-    def _once(self, key: str, level: int, fmt: str, *args) -> None:
-        if key not in self._logged:
-            self._logged.add(key)
-            self.log.log(level, fmt, *args)
+    def _warned(self, key: str, level: int, fmt: str, *args) -> None:
+        self._warn.log(level, key, fmt, *args)
 
     def _lost(self, bus, why: str) -> None:
         """Called in the receive thread: drop the bus, schedule the rebuild."""
@@ -641,7 +686,7 @@ class CanLink:
                 continue
             except Exception as e:           # a driver bug must not end the thread
                 self.counters.inc("rx_errors")
-                self._once("rx-bug", logging.ERROR, "%s: unexpected receive error %r", self.name, e)
+                self._warned("rx-bug", logging.ERROR, "%s: unexpected receive error %r", self.name, e)
                 self._lost(bus, repr(e))
                 continue
             if msg is None:
@@ -685,8 +730,8 @@ class CanLink:
                 except (can.CanError, OSError, ValueError) as e:
                     self.counters.inc("tx_errors")
                     self._failed_bus = bus
-                    self._once(f"tx:{type(e).__name__}", logging.WARNING, "%s: send failed on %s: %s "
+                    self._warned(f"tx:{type(e).__name__}", logging.WARNING, "%s: send failed on %s: %s "
                                "(further ones counted)", self.name, self.desc, e)
                 except Exception as e:
                     self.counters.inc("tx_errors")
-                    self._once("tx-bug", logging.ERROR, "%s: unexpected send error %r", self.name, e)
+                    self._warned("tx-bug", logging.ERROR, "%s: unexpected send error %r", self.name, e)

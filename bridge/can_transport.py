@@ -11,7 +11,14 @@ and ``service()``, in the loop thread at the start of every tick, checks
 them and offers the depth samples to the validator.  Sends go through a
 send thread, so a stuck bus never holds a tick.  Every received frame is
 checked (known ID, DLC, decoding, DBC ranges, alive counter); a bad one is
-counted by reason and logged once per kind, and never reaches the controller.
+counted by reason, logged at once and then at most every 10 s per kind, and
+never reaches the controller.
+
+A second sender on the depth frame's ID (its counters interleave with the
+vehicle's: repeats and steps back) puts that ID in conflict (RxChecker): the
+depth sample in hand is dropped, so the depth failsafe acts at once, every
+depth frame is refused until the counters run clean again, and a critical
+``can_two_senders`` event goes to the log, the GCS and shore.
 
 When the bus fails (hub gone, send or receive error, bus-off) the link
 rebuilds it with backoff in its receive thread; meanwhile depth samples and
@@ -22,10 +29,12 @@ from __future__ import annotations
 
 import logging
 import math
+from typing import Callable
 
 from .can_db import FAILSAFE_CODES, STATE_CODES, BadFrame, CanLink, CanMap, Counters, Encoder, RxChecker, \
     bus_config, clamp_to_signal, describe_bus
 from .depth import DepthValidator
+from .ratelog import RateLimitedLog
 from .transports import ActuatorSink, TickRecord, Transport
 
 log = logging.getLogger("depth-bridge")
@@ -44,8 +53,10 @@ def can_map_of(cfg) -> CanMap:
 class CanTransport(Transport, ActuatorSink):
     name = "can"
 
-    def __init__(self, cfg, validator: DepthValidator, stamp):
+    def __init__(self, cfg, validator: DepthValidator, stamp,
+                 events: Callable[[str, str, str], None] | None = None):
         c = cfg["can"]
+        self.events = events or (lambda kind, text, severity: None)
         self.cfg = cfg
         self.map = can_map_of(cfg)
         self.validator = validator
@@ -67,7 +78,8 @@ class CanTransport(Transport, ActuatorSink):
         self._hb_next = -math.inf
         self._state = "boot"
         self._counters = Counters()
-        self._logged_kinds: set[str] = set()
+        self._warn = RateLimitedLog(log)
+        self._conflicts: frozenset[str] = frozenset()
         self.last_status: dict | None = None
         self._last_rec: TickRecord | None = None
         self.link = CanLink(bus_config(c), stamp=stamp, name="can", rx_maxlen=c["rx_queue"],
@@ -78,12 +90,27 @@ class CanTransport(Transport, ActuatorSink):
         log.info("CAN: %s, %s from %s (%s)", describe_bus(self.link.kw), " and ".join(roles),
                  self.map.dbc_path.name, ", ".join(s.describe() for s in self.map.frames.values()))
 
-    # -- bad input, once per kind -----------------------------------------------------
+    # -- bad input: counted, logged at a bounded rate ---------------------------------
     def _bad(self, kind: str, detail: str) -> None:
         self._counters.inc("bad_" + kind)
-        if kind not in self._logged_kinds:
-            self._logged_kinds.add(kind)
-            log.warning("CAN: ignored frame (%s): %s (further ones are counted, not logged)", kind, detail)
+        self._warn.warning("bad:" + kind, "CAN: ignored frame (%s): %s", kind, detail)
+
+    def _conflicts_changed(self) -> None:
+        now, before = frozenset(self.checker.conflicts), self._conflicts
+        self._conflicts = now
+        for role in sorted(now - before):
+            spec = self.map.get(role)
+            text = (f"CAN: two senders on {spec.name} (0x{spec.frame_id:X}): its counters interleave; "
+                    f"every {spec.name} frame refused until they run clean")
+            log.critical("%s", text)
+            if role == "depth":
+                self.validator.distrust()
+            self.events("can_two_senders", text, "critical")
+        for role in sorted(before - now):
+            spec = self.map.get(role)
+            text = f"CAN: one sender on {spec.name} again; its frames are taken"
+            log.warning("%s", text)
+            self.events("can_two_senders_cleared", text, "notice")
 
     # -- Transport ----------------------------------------------------------------------
     def start(self) -> None:
@@ -113,6 +140,8 @@ class CanTransport(Transport, ActuatorSink):
                 self.last_status = values
             else:
                 self._counters.inc("rx_other")
+        if self.checker.conflicts != self._conflicts:
+            self._conflicts_changed()
 
     def _on_depth(self, t: float, values: dict) -> None:
         spec = self._depth
@@ -124,9 +153,9 @@ class CanTransport(Transport, ActuatorSink):
             return
         z = self.map.depth_from_value(values[spec.signals["value"].name], *self._phys)
         reason = self.validator.offer(t, z)
-        if reason is not None and reason not in self._logged_kinds:
-            self._logged_kinds.add(reason)
-            log.warning("depth sample rejected (%s): %r m from CAN %s (further ones counted)", reason, z, spec.name)
+        if reason is not None:
+            self._warn.warning("rejected:" + reason, "depth sample rejected (%s): %r m from CAN %s",
+                               reason, z, spec.name)
 
     def on_tick(self, rec: TickRecord) -> None:
         if rec.failsafe is not None:
@@ -166,10 +195,8 @@ class CanTransport(Transport, ActuatorSink):
             msg = self.encoder.message(spec, values)
         except Exception as e:                  # cantools EncodeError: a value the DBC cannot carry
             self._counters.inc("encode_errors")
-            key = "encode:" + spec.name
-            if key not in self._logged_kinds:
-                self._logged_kinds.add(key)
-                log.error("CAN: cannot encode %s %r: %s (further ones counted)", spec.name, values, e)
+            self._warn.log(logging.ERROR, "encode:" + spec.name, "CAN: cannot encode %s %r: %s",
+                           spec.name, values, e)
             return
         self.link.send(msg)
 

@@ -42,7 +42,7 @@ def build_extra_transports(cfg, daemon) -> list:
     out = []
     if cfg["depth"]["source"] == "CAN" or cfg["outputs"]["actuators"] == "can":
         from .can_transport import CanTransport
-        out.append(CanTransport(cfg, daemon.validator, daemon.clock.now))
+        out.append(CanTransport(cfg, daemon.validator, daemon.clock.now, daemon.event))
     if cfg["zenoh"]["enabled"]:
         from .zenoh_transport import ZenohTransport
         out.append(ZenohTransport(cfg, daemon))
@@ -745,11 +745,12 @@ class Daemon:
         if self.node is not None:
             r = self.depth_rate_hz
             veh = f" | vehicle {self.node.autopilot.describe()}, depth at {'?' if r is None else f'{r:.1f}'} Hz"
+        refused = sum(t.refused() for t in self.transports)
         log.info("t=%.0f s ticks %d overruns %d lateness med %.2f ms max %.2f ms | depth %s sp %.2f m | "
-                 "ballast %+d pwm %+d | samples ok %d rejected %d | failsafe %s%s",
+                 "ballast %+d pwm %+d | samples ok %d rejected %d | frames refused %d | failsafe %s%s",
                  self.ticks * self.period_s, s["ticks"], s["overruns"], med, s["lateness_max_s"] * 1e3,
                  f"{sample.depth_m:.2f} m" if sample else "none", self.last_setpoint_m,
-                 b, p, s["samples_accepted"], rej, self.failsafes.action() or "none", veh)
+                 b, p, s["samples_accepted"], rej, refused, self.failsafes.action() or "none", veh)
 
     def close(self) -> None:
         """Close the transports and drop the instance lock, sending nothing (alone: a daemon

@@ -38,6 +38,10 @@ class DepthValidator:
         self.fresh = False        # set on every accepted sample; the lockstep loop clears it
         self.duplicate = False    # set by a source that saw a sample it already had
 
+    def distrust(self) -> None:
+        """Forget the sample in hand (its source is in doubt): the reading is stale from now."""
+        self.latest = None
+
     def reject(self, reason: str) -> None:
         self.rejected[reason] += 1
 

@@ -53,7 +53,8 @@ _ALL = 0
 SETPOINT_ID = mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED
 # The daemon's events the autopilot (and every ground station on the links) is told of.
 STATUSTEXT_EVENTS = frozenset({"failsafe_entered", "failsafe_cleared", "stop", "setpoint_refused",
-                               "depth_source_refused", "log_write_failed", "log_write_resumed"})
+                               "depth_source_refused", "log_write_failed", "log_write_resumed",
+                               "can_two_senders", "can_two_senders_cleared"})
 
 
 class Counters(dict):

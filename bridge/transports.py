@@ -66,6 +66,10 @@ class Transport(ABC):
     def counters(self) -> dict:
         return {}
 
+    def refused(self) -> int:
+        """Frames or messages refused so far, every reason together (the summary line's count)."""
+        return sum(v for k, v in self.counters().items() if k.startswith("bad_") and isinstance(v, int))
+
     def close(self) -> None:
         """Release sockets and threads; called last, on every exit path."""
 

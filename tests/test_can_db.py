@@ -168,3 +168,60 @@ def test_daemon_config_checks_the_can_section_and_its_dbc(tmp_path):
         DaemonConfig(sitl.write_config(tmp_path / "h.toml", outputs={"actuators": "can"},
                                        can={"reconnect_min_s": 9.0, "reconnect_max_s": 1.0}))
     assert math.isfinite(cfg["can"]["counter_resync_s"])
+
+
+def test_two_senders_on_one_id_put_it_in_conflict_until_the_counters_run_clean(cmap):
+    """The vehicle's depth counter and a second sender's interleave: every other frame steps
+    the counter back.  Three such steps in sixteen frames is a conflict; every frame of that
+    ID is then refused until five seconds pass without one."""
+    chk = RxChecker(cmap, ("depth", "status"), ("ballast", "thruster", "heartbeat"), resync_s=1.0)
+    depth = cmap.get("depth")
+    vehicle, rogue = Encoder(), Encoder()
+    for _ in range(9):
+        rogue.message(depth, {"Depth": 3.0, "Status": 0})        # the rogue's counter runs 9 ahead
+    taken, reasons, t = [], [], 0.0
+    for k in range(12):
+        for enc, z in ((vehicle, 1.37), (rogue, 3.0)):
+            t += 0.025
+            try:
+                role, values, _ = chk.check(enc.message(depth, {"Depth": z, "Status": 0}), t)
+                taken.append((t, values["Depth"]))
+            except BadFrame as e:
+                reasons.append(e.reason)
+    assert chk.conflicts == {"depth"}
+    assert "two_senders" in reasons
+    # the rogue's frames are never taken, and nothing once the conflict is declared (by its
+    # third step back, 0.15 s in)
+    assert all(z == pytest.approx(1.37) and tt < 0.15 for tt, z in taken), taken
+    # the rogue stops: the vehicle's frames are refused for 5 s, then taken again
+    t_stop = t
+    while t < t_stop + 6.0:
+        t += 0.05
+        try:
+            chk.check(vehicle.message(depth, {"Depth": 1.37, "Status": 0}), t)
+            break
+        except BadFrame as e:
+            assert e.reason == "two_senders"
+    assert t_stop + 5.0 <= t <= t_stop + 5.2 and chk.conflicts == set()
+
+
+def test_one_sender_restarting_its_counter_is_not_a_conflict(cmap):
+    """A sender that reboots steps its counter back once; the frames until its counter passes
+    the old one are refused as stale or repeated, as before, and there is no conflict."""
+    chk = RxChecker(cmap, ("depth",), (), resync_s=1.0)
+    depth = cmap.get("depth")
+    enc = Encoder()
+    t = 0.0
+    for _ in range(4):                                 # counters 0-3
+        t += 0.05
+        chk.check(enc.message(depth, {"Depth": 2.0, "Status": 0}), t)
+    enc = Encoder()                                    # rebooted: counter from 0 again
+    refused = 0
+    for _ in range(40):
+        t += 0.05
+        try:
+            chk.check(enc.message(depth, {"Depth": 2.0, "Status": 0}), t)
+        except BadFrame as e:
+            assert e.reason in ("counter_stale", "counter_repeat")
+            refused += 1
+    assert refused == 4 and chk.conflicts == set()          # 0, 1, 2 stale and 3 a repeat

@@ -1,6 +1,7 @@
 """The daemon against the simulated vehicle over CAN: real processes, the socketcand hub on 127.0.0.1."""
 import ast
 import json
+import re
 import signal
 import socket
 import subprocess
@@ -92,6 +93,48 @@ def test_flies_to_a_fixed_depth_with_depth_and_commands_on_can(procs, tmp_path):
     assert s["applied"]["ballast_source"] == "can"
     # the vehicle applied what the daemon sent: its final state is the daemon's neutral stop
     assert s["applied"]["pwm_cmd"] == 0 and s["applied"]["ballast_cmd"] == 0
+
+
+
+def test_a_second_sender_on_the_depth_id_is_caught_and_never_steers(procs, tmp_path):
+    """A rogue node floods 3.0 m on the DEPTH frame's ID with its own counter while the
+    vehicle sits at 1.37 m: the interleaved counters put the ID in conflict, the daemon drops
+    its sample and enters the depth failsafe at once, says so (log, event), counts every
+    refused frame in its summary line, and takes the vehicle's frames again once the rogue
+    has been gone for the clear time."""
+    port = sitl.free_tcp_port()
+    start_vehicle(procs, "--initial-depth", "1.37", "--speedup", "5", "--can", "--can-hub", str(port))
+    assert sitl.wait_for(lambda: listening(port), 10), procs.log("vehicle")
+    cfg = can_cfg(tmp_path, port, setpoint={"source": "fixed", "depth_m": 1.37}, failsafe={"recovery_s": 2.0},
+                  log={"summary_period_s": 2.0})
+    b = procs.bridge(cfg, "--speedup", "5", "--duration", "40")
+    assert sitl.wait_for(lambda: (tmp_path / "bridge.csv").exists()
+                         and len((tmp_path / "bridge.csv").read_text().splitlines()) > 20, 20), procs.log("bridge")
+    cmap = CanMap.from_config(validate({"can": {}}, (CAN,), "t")["can"], "t: [can] ")
+    depth = cmap.get("depth")
+    rogue, enc = can.Bus(interface="socketcand", channel="vcan0", host="127.0.0.1", port=port, tcp_tune=True), Encoder()
+    try:
+        end = time.monotonic() + 1.5                       # 7.5 s of mission time, at the vehicle's rate
+        while time.monotonic() < end:
+            rogue.send(enc.message(depth, {"Depth": 3.0, "Status": 0}))
+            time.sleep(0.01)
+    finally:
+        rogue.shutdown()
+    assert wait_exit(b, 20) == 0, procs.log("bridge")
+    tr = sitl.read_trace(tmp_path / "bridge.csv")
+    finite = np.isfinite(tr["depth_m"])
+    assert np.all(tr["depth_m"][finite] < 2.0), "the rogue's depth reached the controller"
+    fs = tr["failsafe"]
+    enter = _first(fs, lambda a: a != 0)
+    assert enter is not None, "no failsafe while two nodes sent depth"
+    assert not np.isfinite(tr["depth_m"][enter])           # the sample in hand was dropped
+    assert fs[-1] == 0, "the failsafe never cleared after the rogue left"
+    log = procs.log("bridge")
+    assert "two senders on DEPTH" in log and "one sender on DEPTH again" in log
+    c = daemon_counters(log)
+    assert c["bad_two_senders"] > 0
+    refused = [int(x) for x in re.findall(r"frames refused (\d+)", log)]
+    assert refused and max(refused) >= c["bad_two_senders"]
 
 
 def _rms(tr, t0, t1):

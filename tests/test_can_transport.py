@@ -86,7 +86,7 @@ def test_good_depth_and_status_reach_the_validator(rig):
     assert c["rx_depth"] == 5 and c["rx_status"] == 1 and not any(k.startswith("bad_") for k in c)
 
 
-def test_bad_frames_are_counted_by_reason_logged_once_and_never_reach_the_validator(rig, caplog):
+def test_bad_frames_are_counted_by_reason_logged_at_a_bounded_rate_and_never_reach_the_validator(rig, caplog):
     tr, val, clock, veh, enc, cfg = rig
     m = cfg.can_map
     veh.send(depth_frame(enc, m, 5.0))                         # counter 0: good
