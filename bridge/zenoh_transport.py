@@ -34,6 +34,7 @@ from collections import deque
 
 import zenoh
 
+from .ratelog import RateLimitedLog
 from .transports import TickRecord, Transport
 from .zenoh_config import (COMMANDS, SCHEMA_VERSION, CommandError, daemon_session_config, effective_mode,
                            endpoints, keys, parse_command)
@@ -117,6 +118,8 @@ class ZenohTransport(Transport):
         self._thread: threading.Thread | None = None
         self._session = None
         self._last: TickRecord | None = None
+        self._last_wall_s = 0.0          # time.time() at the last tick
+        self._warn = RateLimitedLog(log)
         self._tick_t = 0.0                       # mission time of the tick in progress (events are stamped with it)
         self._n_ticks = 0
         self._t0_wall = time.time()
@@ -139,14 +142,16 @@ class ZenohTransport(Transport):
         self._thread.start()
 
     def on_tick(self, rec: TickRecord) -> None:
+        wall = time.time()
         self._last = rec
+        self._last_wall_s = wall
         self._n_ticks += 1
         if self._n_ticks % self.every:
             return
         q = self._q
         if len(q) == q.maxlen:
             self.c_loop["records_dropped_queue"] += 1
-        q.append((rec, time.time()))
+        q.append((rec, wall))
         self.c_loop["records_queued"] += 1
         self._wake.set()
 
@@ -212,30 +217,35 @@ class ZenohTransport(Transport):
             z = args["depth_m"]
             limit = d.cfg["failsafe"]["max_depth_m"]
             if z < 0.0:
-                return False, self._answer(name, False, f"depth_m = {z:g}: above the surface (depth is positive down)",
-                                           requested_m=z)
+                return self._refused_in_loop(name, "out_of_range", f"depth_m = {z:g}: above the surface "
+                                                                   f"(depth is positive down)", requested_m=z)
             if z > limit:
-                return False, self._answer(name, False, f"depth_m = {z:g}: deeper than the max-depth failsafe "
-                                                        f"[failsafe] max_depth_m = {limit:g}", requested_m=z)
+                return self._refused_in_loop(name, "out_of_range", f"depth_m = {z:g}: deeper than the max-depth "
+                                             f"failsafe [failsafe] max_depth_m = {limit:g}", requested_m=z)
         elif name == "hold":
             s = d.validator.latest
             if s is None or t_s - s.t_s > d.cfg["depth"]["timeout_s"]:
-                return False, self._answer(name, False, "no valid depth sample to hold")
+                return self._refused_in_loop(name, "no_sample", "no valid depth sample to hold")
             z = s.depth_m
         else:                                   # resume: the configured setpoint
             z = d.cfg["setpoint"]["depth_m"]
         accepted, in_force, reason = d.external_setpoint(z, origin="zenoh")
         return accepted, self._answer(name, accepted, reason, requested_m=z, setpoint_m=_num(in_force))
 
+    def _refused_in_loop(self, name: str, kind: str, reason: str, **extra) -> tuple[bool, dict]:
+        """A command the loop refuses (its value against the daemon's state): logged at a
+        bounded rate and an event, as the ones refused on arrival."""
+        self._warn.warning("loop:" + kind, "zenoh: command %s refused: %s", name, reason)
+        self._queue_event("command_refused", f"command {name} refused: {reason}", "warning")
+        return False, self._answer(name, False, reason, **extra)
+
     def _refuse(self, query, name: str, kind: str, reason: str) -> None:
         with self._lock:
             r = self.c_zenoh["commands_refused"]
             r[kind] = r.get(kind, 0) + 1
-            first = r[kind] == 1
-        # Once per kind at warning, as for MAVLink and CAN: a flood of bad commands must
+        # At a bounded rate per kind, as for MAVLink and CAN: a flood of bad commands must
         # not flood the log.  Every one is still counted, answered and an event.
-        log.log(logging.WARNING if first else logging.DEBUG, "zenoh: command %s refused: %s%s", name, reason,
-                " (further ones of this kind are counted, logged at debug level)" if first else "")
+        self._warn.warning(kind, "zenoh: command %s refused: %s", name, reason)
         self._queue_event("command_refused", f"command {name} refused: {reason}", "warning")
         try:
             query.reply_err(dumps(self._answer(name, False, reason)), encoding=self._json)
@@ -275,7 +285,7 @@ class ZenohTransport(Transport):
     def status(self) -> dict:
         d, c = self.daemon, self.cfg
         rec = self._last
-        state = telemetry_record(self.vehicle, self._seq, rec, time.time()) if rec is not None else None
+        state = telemetry_record(self.vehicle, self._seq, rec, self._last_wall_s) if rec is not None else None
         lat = sorted(d.lateness.recent(1000))
         n = len(lat)
         z = c["zenoh"]
@@ -287,7 +297,8 @@ class ZenohTransport(Transport):
             "mission_started": d.mission_t0 is not None,
             "autopilot": d.autopilot_status(),
             "config": {
-                "file": str(c.path), "allocation": c.controller.allocation, "rate_hz": c.controller.rate_hz,
+                # the values in force: a MAVLink PARAM_SET changes them in cfg
+                "file": str(c.path), "allocation": c["controller"]["allocation"], "rate_hz": c.controller.rate_hz,
                 "speedup": d.clock.speedup, "lockstep": d.lockstep,
                 "k_pi": c["controller"]["k_pi"], "tau_pi_s": c["controller"]["tau_pi_s"],
                 "tau_f_s": c["controller"]["tau_f_s"],

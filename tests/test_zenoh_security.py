@@ -9,6 +9,7 @@ import shutil
 import time
 
 import pytest
+from pymavlink import mavutil
 
 from sim import sitl
 from tests.test_zenoh_helpers import (CONFIG, Collector, daemon_config, loopback, make_certs, run_watch,
@@ -145,8 +146,16 @@ def test_bad_commands_are_refused_with_reasons_counted_and_change_nothing(comman
     assert z["commands_received"] == len(bad) + 3 and z["commands_applied"] == 3
     assert z["commands_refused"] == {"malformed": 2, "invalid": 2, "unknown_command": 2}
     assert z["commands_refused_by_daemon"] == 2                     # the two out-of-range depths
+    # every refusal is an event and in the log, those the loop decides (the depth against the
+    # surface and the max-depth failsafe) as those refused on arrival
+    assert col.wait(lambda c: len([e for e in c.records("events") if e["event"] == "command_refused"]) >= 8, 3)
     refused = [e for e in col.records("events") if e["event"] == "command_refused"]
-    assert len(refused) == 6 and all(e["severity"] == "warning" for e in refused)
+    assert len(refused) == 8 and all(e["severity"] == "warning" for e in refused)
+    texts = " | ".join(e["text"] for e in refused)
+    assert "deeper than the max-depth failsafe" in texts and "above the surface" in texts
+    log = c["tmp"].joinpath("bridge.log").read_text()
+    # the first of a kind at once; the second (the same kind within 10 s) is held back, counted
+    assert "command setpoint refused: depth_m = 50" in log and "depth_m = -2" not in log
 
 
 def test_telemetry_over_mutual_tls(procs, tmp_path, zs):
@@ -183,3 +192,42 @@ def test_telemetry_over_mutual_tls(procs, tmp_path, zs):
     # With the vehicle's certificate it connects.
     ok = zs.open(loopback("client", connect=[ep], config_file=certs / "zenoh-vehicle-tls.json5"))
     assert isinstance(ok, zenoh.Session)
+
+
+def test_status_reports_the_configuration_in_force_and_the_last_ticks_time(procs, tmp_path, zs):
+    """After a ground station sets CTL_ALLOC over MAVLink, the status query's config says the
+    allocation in force; its state is the last tick's record, stamped with that tick's time."""
+    zport, uport, gport = sitl.free_tcp_port(), sitl.free_udp_port(), sitl.free_udp_port()
+    zs.router(zport)
+    shore = zs.client(zport)
+    col = Collector(shore, "auv/auv1/depth/telemetry")
+    procs.vehicle(uport, "--initial-depth", "3")
+    cfg = daemon_config(tmp_path, uport, mavlink={"gcs_endpoint": f"udpin:127.0.0.1:{gport}"},
+                        setpoint={"source": "fixed", "depth_m": 3.0},
+                        zenoh={"connect": [f"tcp/127.0.0.1:{zport}"], "vehicle": "auv1"})
+    procs.bridge(cfg)
+    assert col.wait(lambda c: len(c.records("telemetry")) > 5, 15), procs.log("bridge")
+
+    def status():
+        return json.loads(list(shore.get("auv/auv1/depth/status", timeout=3))[0].ok.payload.to_string())
+
+    assert status()["config"]["allocation"] == "complementary"
+    gcs = mavutil.mavlink_connection(f"udpout:127.0.0.1:{gport}", source_system=255, source_component=190)
+    try:
+        got = None
+        end = time.monotonic() + 5
+        while got is None and time.monotonic() < end:
+            gcs.mav.heartbeat_send(6, 8, 0, 0, 4)
+            gcs.mav.param_set_send(255, 191, b"CTL_ALLOC", 1.0, 9)
+            got = gcs.recv_match(type="PARAM_VALUE", blocking=True, timeout=0.5)
+        assert got is not None and got.param_id == "CTL_ALLOC" and got.param_value == 1.0, got
+    finally:
+        gcs.close()
+    st = status()
+    assert st["config"]["allocation"] == "thrusters-only", st["config"]
+    state = st["state"]
+    assert state["wall_time_s"] < st["wall_time_s"]
+    # the same tick's telemetry record carries the same wall time
+    assert col.wait(lambda c: any(r["t_s"] == state["t_s"] for r in c.records("telemetry")), 3)
+    rec = next(r for r in col.records("telemetry") if r["t_s"] == state["t_s"])
+    assert rec["wall_time_s"] == state["wall_time_s"]
