@@ -313,12 +313,27 @@ def cmd_command(args) -> int:
 
 # --- plot a recorded run -------------------------------------------------------------------
 def load_recording(path: str) -> dict[str, dict[str, list]]:
-    """Telemetry columns per vehicle from a --record file (JSON lines or CSV)."""
+    """Telemetry columns per run from a --record file (JSON lines or CSV).
+
+    A daemon restarted during the recording numbers its records from 1 again:
+    where a vehicle's ``seq`` does not grow, a new run begins.  A vehicle with
+    one run is keyed by its name, one with several by "name run 1", "name run 2"...
+    """
     cols = ("t_s", "depth_m", "setpoint_m", "u1_kg_s", "u2_n", "pwm_cmd", "ballast_cmd")
-    out: dict[str, dict[str, list]] = {}
+    runs: dict[str, list[dict[str, list]]] = {}
+    last_seq: dict[str, float] = {}
 
     def add(vehicle, r):
-        d = out.setdefault(vehicle, {c: [] for c in cols})
+        try:
+            seq = float(r.get("seq"))
+        except (TypeError, ValueError):
+            seq = math.nan
+        mine = runs.setdefault(vehicle, [])
+        if not mine or not seq > last_seq.get(vehicle, -math.inf):
+            mine.append({c: [] for c in cols})
+        if math.isfinite(seq):
+            last_seq[vehicle] = seq
+        d = mine[-1]
         for c in cols:
             x = r.get(c)
             try:
@@ -337,6 +352,10 @@ def load_recording(path: str) -> dict[str, dict[str, list]]:
                 item = json.loads(line)
                 if item.get("kind") == "telemetry":
                     add(vehicle_of(item["key"]), item["record"])
+    out: dict[str, dict[str, list]] = {}
+    for vehicle, mine in runs.items():
+        for k, d in enumerate(mine, 1):
+            out[vehicle if len(mine) == 1 else f"{vehicle} run {k}"] = d
     return out
 
 
@@ -346,11 +365,11 @@ def cmd_plot(args) -> int:
     if not runs:
         print(f"depth-watch: no telemetry in {args.recording}", file=sys.stderr)
         return EXIT_REFUSED
-    n = len(runs)
+    n = len({k.split(" run ")[0] for k in runs})
     # The daemon does not know the tank's water, so the second row is the flow demand u1.
     plot_panels(sorted(runs.items()), args.out, f"depth-watch recording {Path(args.recording).name}",
                 ballast_panel=("u1_kg_s", 1000.0, "ballast flow demand u1 [g/s]"), time_label="mission time [s]")
-    print(f"{args.out}: {n} vehicle(s), {sum(len(r['t_s']) for r in runs.values())} records")
+    print(f"{args.out}: {n} vehicle(s), {len(runs)} run(s), {sum(len(r['t_s']) for r in runs.values())} records")
     return 0
 
 
