@@ -431,7 +431,8 @@ class Daemon:
         c = self.cfg
         log.info("depth-bridge: %s at %g Hz, depth from %s, setpoint %s, ballast by %s, speedup %g%s",
                  c.controller.allocation, c.controller.rate_hz, c["depth"]["source"], self.setpoint.source,
-                 c["ballast"]["method"], self.clock.speedup, ", lockstep" if self.lockstep else "")
+                 "CAN" if c["outputs"]["actuators"] == "can" else c["ballast"]["method"], self.clock.speedup,
+                 ", lockstep" if self.lockstep else "")
         self.running = True
         self._next_summary_s = self.cfg["log"]["summary_period_s"]
         # Everything built so far (modules, design, sockets) is permanent: move it out of

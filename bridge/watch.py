@@ -59,7 +59,26 @@ def open_session(args):
     except Exception as e:
         where = ", ".join(connect or args.listen or [args.zenoh_config or "?"])
         raise SessionError(f"no Zenoh session via {where}: {str(e).split(' at ')[0]} "
-                           f"(nothing listening there, or the credentials were refused)") from None
+                           f"({_why_no_session(args.listen, args.user)})") from None
+
+
+def _why_no_session(listen: list[str] | None, user: str | None) -> str:
+    """The likely cause, checked where it can be: a listen port another process holds."""
+    for ep in listen or ():
+        proto, _, addr = ep.partition("/")
+        host, _, port = addr.rpartition(":")
+        if proto not in ("tcp", "tls") or not port.isdigit():
+            continue
+        import socket
+        fam = socket.AF_INET6 if host.startswith("[") else socket.AF_INET
+        with socket.socket(fam, socket.SOCK_STREAM) as s:
+            try:
+                s.bind((host.strip("[]"), int(port)))
+            except OSError as e:
+                return f"cannot listen on {ep}: {e.strerror or e} (another router or depth-watch there?)"
+    if listen:
+        return "the listen endpoints could not be opened"
+    return "nothing listening there, or the credentials were refused" if user else "nothing listening there"
 
 
 class SessionError(RuntimeError):

@@ -54,11 +54,12 @@ EVENT_FIELDS = ("schema", "kind", "vehicle", "seq", "t_s", "wall_time_s", "event
 
 
 def _num(x):
-    """A float for JSON: None for missing or non-finite values (JSON has no NaN)."""
+    """A float for JSON: None for missing or non-finite values (JSON has no NaN), and
+    never -0.0 (an error of exactly zero reads 0.0)."""
     if x is None:
         return None
     x = float(x)
-    return x if math.isfinite(x) else None
+    return x + 0.0 if math.isfinite(x) else None
 
 
 def telemetry_record(vehicle: str, seq: int, rec: TickRecord, wall_s: float) -> dict:

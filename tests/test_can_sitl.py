@@ -131,6 +131,7 @@ def test_a_second_sender_on_the_depth_id_is_caught_and_never_steers(procs, tmp_p
     assert fs[-1] == 0, "the failsafe never cleared after the rogue left"
     log = procs.log("bridge")
     assert "two senders on DEPTH" in log and "one sender on DEPTH again" in log
+    assert "ballast by CAN" in log                         # the start line names the actuator bus
     c = daemon_counters(log)
     assert c["bad_two_senders"] > 0
     refused = [int(x) for x in re.findall(r"frames refused (\d+)", log)]

@@ -211,8 +211,13 @@ def test_depth_watch_count_once_json_csv_and_no_router(procs, tmp_path, zs):
     zport, uport = sitl.free_tcp_port(), sitl.free_udp_port()
     # Nothing listening: a clear error and exit 3.
     r = run_watch("--connect", f"tcp/127.0.0.1:{zport}", "--once")
-    assert r.returncode == 3 and "no Zenoh session" in r.stderr
+    assert r.returncode == 3 and "no Zenoh session" in r.stderr and "nothing listening there" in r.stderr
+    assert "credentials" not in r.stderr                      # none were given
     zs.router(zport)
+    # Its listen port held by another process: said so, not blamed on anything else.
+    r = run_watch("--listen", f"tcp/127.0.0.1:{zport}", "--once")
+    assert r.returncode == 3 and f"cannot listen on tcp/127.0.0.1:{zport}" in r.stderr, r.stderr
+    assert "in use" in r.stderr and "credentials" not in r.stderr
     procs.vehicle(uport, "--initial-depth", "4")
     cfg = daemon_config(tmp_path, uport, controller={"rate_hz": 20.0},
                         zenoh={"connect": [f"tcp/127.0.0.1:{zport}"], "telemetry_rate_hz": 5.0})
