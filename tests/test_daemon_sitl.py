@@ -378,7 +378,7 @@ def test_depth_sources_and_servo_ballast(procs, tmp_path, source):
     assert abs(tr["depth_m"][-1] - 4.0) < 0.6            # it went down towards 4 m
     log = procs.log("bridge")
     told = log.split("INFO    stopped (")[0]          # the log before the final statistics' counter names
-    assert "no COMMAND_ACK" not in told and "refused" not in told
+    assert "no COMMAND_ACK" not in told and "refused:" not in told and "frames refused 0" in told
 
 
 def test_denied_ballast_commands_are_reported(procs, tmp_path):
