@@ -33,6 +33,7 @@ from .mavlink_link import mavlink
 from .mavlink_node import MavlinkNode
 from .params import BY_NAME, PARAMS, from_wire, to_wire
 from .ratelog import RateGate
+from .sd_notify import Supervision, status_line
 from .setpoint import Setpoint
 from .transports import TickRecord, Transport
 
@@ -104,6 +105,8 @@ class Window:
 
 
 class Daemon:
+    _sd: Supervision | None = None      # systemd's notify protocol, set by run() under a Type=notify unit
+
     def __init__(self, cfg: DaemonConfig, *, speedup: float = 1.0, lockstep: bool = False,
                  duration_s: float | None = None, trace_path: str | None = None, log_dir: str | None = None,
                  stats_path: str | None = None):
@@ -428,6 +431,9 @@ class Daemon:
     def run(self) -> int:
         signal.signal(signal.SIGINT, self._stop)
         signal.signal(signal.SIGTERM, self._stop)
+        # Under a Type=notify unit: READY, WATCHDOG and STATUS after ticks, STOPPING on the way
+        # out.  None without $NOTIFY_SOCKET, and then nothing is sent.
+        self._sd = Supervision.from_env()
         c = self.cfg
         log.info("depth-bridge: %s at %g Hz, depth from %s, setpoint %s, ballast by %s, speedup %g%s",
                  c.controller.allocation, c.controller.rate_hz, c["depth"]["source"], self.setpoint.source,
@@ -545,7 +551,12 @@ class Daemon:
                 break
 
     def _after_tick(self, t_s: float) -> bool:
-        """The summary line when due and the duration limit, for both loops; True: stop."""
+        """The summary line when due, systemd's notifications, and the duration limit, for both
+        loops; True: stop."""
+        if self._sd is not None:
+            # A tick with no usable sample counts as stale, so fewer stale ticks than ticks means
+            # some tick had a valid sample; having returned, it sent its commands.
+            self._sd.after_tick(self.ticks, self.stale_ticks < self.ticks, self._sd_status)
         if t_s >= self._next_summary_s:
             self.summary()
             self._next_summary_s += self.cfg["log"]["summary_period_s"]
@@ -643,6 +654,13 @@ class Daemon:
                              self.node.autopilot.describe() if self.node is not None else None)
             for t in self._tick_listeners:
                 t.on_tick(rec)
+
+    def _sd_status(self) -> str:
+        """systemd's STATUS= line: the failsafe action and its causes, the depth, the setpoint."""
+        fs = self.failsafes
+        sample = self.validator.latest
+        return status_line(fs.action(), [c for c, on in fs.active.items() if on],
+                           None if sample is None else sample.depth_m, self.last_setpoint_m)
 
     def _resume(self, t_s: float) -> None:
         """Control returns after a hold: bumpless from the frozen state, or afresh if the situation
@@ -765,6 +783,8 @@ class Daemon:
 
     def _safe_stop(self) -> None:
         """Neutral thrusters and stopped ballast, sent more than once (UDP), on every exit path."""
+        if self._sd is not None:
+            self._sd.stopping(self.stop_reason or "exit")      # STOPPING=1 (it never raises)
         try:
             for _ in range(3):
                 self.actuators.send_neutral()
@@ -788,3 +808,5 @@ class Daemon:
             import json
             with open(self.stats_path, "w") as f:
                 json.dump(stats | {"stop_reason": self.stop_reason, "period_s": self.period_s}, f, indent=1)
+        if self._sd is not None:
+            self._sd.close()

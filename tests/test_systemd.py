@@ -1,4 +1,5 @@
-"""The shipped systemd unit: valid, unprivileged, hardened; and the daemon flies as an unprivileged user."""
+"""The shipped systemd unit: valid, unprivileged, hardened, supervised (Type=notify and a watchdog); and the
+daemon flies as an unprivileged user, telling the service manager when it is ready and when it stops."""
 import json
 import os
 import re
@@ -6,17 +7,30 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 
 from bridge.config import CONFIG_DIR
+from bridge.daemon_config import DaemonConfig
 from sim import sitl
+from tests.test_sd_notify import Listener
 
 pytestmark = pytest.mark.integration
 UNIT = CONFIG_DIR / "depth-bridge.service"
 NOBODY = 65534
+# Every hardening directive of the unit, as it must stay.
+HARDENING = {
+    "NoNewPrivileges": "true", "CapabilityBoundingSet": "", "AmbientCapabilities": "", "ProtectSystem": "strict",
+    "ProtectHome": "true", "PrivateTmp": "true", "PrivateDevices": "true", "ProtectClock": "true",
+    "ProtectHostname": "true", "ProtectKernelLogs": "true", "ProtectKernelModules": "true",
+    "ProtectKernelTunables": "true", "ProtectControlGroups": "true", "ProtectProc": "invisible", "ProcSubset": "pid",
+    "PrivateMounts": "true", "RestrictNamespaces": "true", "RestrictSUIDSGID": "true", "RestrictRealtime": "true",
+    "LockPersonality": "true", "RemoveIPC": "true", "UMask": "0027", "SystemCallArchitectures": "native",
+    "SystemCallFilter": "@system-service", "SystemCallErrorNumber": "EPERM",
+    "RestrictAddressFamilies": "AF_INET AF_INET6 AF_UNIX AF_CAN",
+}
+FS_GCS_TIMEOUT_S = 2.5      # ArduSub's GCS failsafe, the first of the vehicle's own to act on silent overrides
 
 
 def directives(text):
@@ -46,6 +60,24 @@ def test_the_unit_runs_as_a_user_with_no_capabilities():
     assert d["NoNewPrivileges"] == ["true"]
     assert "2 3" in d["RestartPreventExitStatus"][0]       # a bad config is not restarted in a loop
     assert d["KillSignal"] == ["SIGTERM"]                   # the signal that sends neutral, then exits 0
+
+
+def test_the_unit_keeps_every_hardening_directive():
+    d = directives(UNIT.read_text())
+    assert {k: d.get(k) for k in HARDENING} == {k: [v] for k, v in HARDENING.items()}
+
+
+def test_the_unit_is_supervised_with_a_watchdog_the_loop_can_keep():
+    """Type=notify, only the daemon may notify, and a watchdog whose ping interval (half of it) is
+    many loop periods of every shipped config, and no shorter than the vehicle's own failsafe."""
+    d = directives(UNIT.read_text())
+    assert d["Type"] == ["notify"] and d["NotifyAccess"] == ["main"]
+    watchdog_s = float(d["WatchdogSec"][0])
+    assert watchdog_s / 2 >= FS_GCS_TIMEOUT_S
+    for path in sorted(CONFIG_DIR.glob("bridge*.toml")):
+        period_s = 1.0 / DaemonConfig(path).controller.rate_hz
+        assert watchdog_s / 2 >= 10 * period_s, path
+    assert "Restart" in d and d["Restart"] == ["on-failure"]  # a watchdog kill is a failure: restarted
 
 
 @pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze is not installed")
@@ -110,25 +142,36 @@ def _fly_as_nobody(tmp_path):
         os.setgid(NOBODY)
         os.setuid(NOBODY)
 
+    # The service manager's notify socket, which the unprivileged daemon must be able to write to.
+    notify = Listener(str(tmp_path / "notify"))
+    (tmp_path / "notify").chmod(0o666)
     bridge = None
+    blog = open(tmp_path / "bridge.log", "w")
     try:
         python, env = interpreter_for_nobody(drop)
         bridge = subprocess.Popen([python, "-m", "bridge.cli", "run", "--config", str(cfg), "--speedup", "5",
-                                   "--log-dir", str(logdir)], preexec_fn=drop, env=env,
-                                  cwd=str(Path(__file__).parent.parent), stdout=subprocess.PIPE,
-                                  stderr=subprocess.STDOUT, text=True)
-        time.sleep(6.0)
+                                   "--log-dir", str(logdir)], preexec_fn=drop,
+                                  env=dict(env, NOTIFY_SOCKET=str(tmp_path / "notify"), PYTHONUNBUFFERED="1"),
+                                  cwd=str(Path(__file__).parent.parent), stdout=blog, stderr=subprocess.STDOUT)
+        assert notify.wait(lambda m: m == "READY=1", 60.0) is not None, (tmp_path / "bridge.log").read_text()
+        # Flying: more than 25 records in the flight log (it reaches the disk every [log] flush_s).
+        assert sitl.wait_for(lambda: sum(sum(1 for _ in open(p)) for p in logdir.glob("*.jsonl")) > 25, 60.0)
         status = Path(f"/proc/{bridge.pid}/status").read_text()
         uids = re.search(r"^Uid:\s+(.*)$", status, re.M).group(1).split()
         caps = re.search(r"^CapEff:\s+(\S+)$", status, re.M).group(1)
-        assert bridge.poll() is None, bridge.communicate()[0][-2000:]
+        assert bridge.poll() is None, (tmp_path / "bridge.log").read_text()[-2000:]
+        mark = len(notify.messages)
         bridge.send_signal(signal.SIGTERM)
-        out, _ = bridge.communicate(timeout=10)
+        assert notify.wait(lambda m: m == "STOPPING=1", 15.0, since=mark) is not None
+        bridge.wait(timeout=15)
     finally:
         if bridge is not None and bridge.poll() is None:
             bridge.kill()
             bridge.wait()
+        blog.close()
         sitl.stop(vehicle)
+        notify.close()
+    out = (tmp_path / "bridge.log").read_text()
     assert set(uids) == {str(NOBODY)} and int(caps, 16) == 0, out[-2000:]
     assert bridge.returncode == 0, out[-2000:]
     v = json.loads((tmp_path / "vehicle.json").read_text())
