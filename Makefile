@@ -9,7 +9,7 @@ STAMP  := $(VENV)/.installed-stamp
 OUT    := out
 BUS    ?= mavlink
 
-.PHONY: demo test bench fuzz scenarios clean
+.PHONY: demo test bench fuzz scenarios wheel clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -38,6 +38,10 @@ FUZZ_RUNS ?= 200000
 fuzz: $(STAMP)
 	$(PY) -m pip install --quiet -e '.[fuzz]'
 	$(PY) fuzz/run.py --runs $(FUZZ_RUNS)
+
+# The wheel for the companion computer (docs/deploy.md), built with the venv's setuptools.
+wheel: $(STAMP)
+	$(PY) -m pip wheel --quiet --no-deps --no-build-isolation --wheel-dir $(OUT)/dist .
 
 clean:
 	rm -rf $(OUT) .pytest_cache

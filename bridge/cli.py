@@ -53,6 +53,31 @@ def cmd_check(args) -> int:
     return 0
 
 
+def cmd_init(args) -> int:
+    """Copy the shipped data (CONFIG_DIR) into a folder for editing; no file is overwritten without --force."""
+    import shutil
+    from pathlib import Path
+    from .config import CONFIG_DIR, shipped_files
+    dest = Path(args.dir)
+    files = shipped_files()
+    if dest.exists() and not dest.is_dir():
+        raise OptionError(f"init DIR = {args.dir!r}: not a directory")
+    if dest.exists() and dest.samefile(CONFIG_DIR):
+        raise OptionError(f"init DIR = {args.dir!r}: that is the shipped data itself ({CONFIG_DIR})")
+    clash = [str(dest / f.name) for f in files if (dest / f.name).exists() or (dest / f.name).is_symlink()]
+    if clash and not args.force:
+        raise OptionError(f"init DIR = {args.dir!r}: {', '.join(clash)} already exist; nothing written "
+                          f"(--force overwrites them)")
+    try:
+        dest.mkdir(parents=True, exist_ok=True)
+        for f in files:
+            shutil.copyfile(f, dest / f.name)
+            print(f"wrote {dest / f.name}")
+    except OSError as e:
+        raise OptionError(f"init DIR = {args.dir!r}: cannot write {e.filename or dest}: {e.strerror or e}") from None
+    return 0
+
+
 def positive_number(what: str):
     """An argparse type: a finite number > 0; a refusal names the value and the allowed range."""
     def parse(text: str) -> float:
@@ -89,6 +114,11 @@ def build_parser() -> argparse.ArgumentParser:
     c = sub.add_parser("check", parents=[opts],
                        help="check a config file, its endpoints and what a run with these options writes, then exit")
     c.set_defaults(func=cmd_check)
+    i = sub.add_parser("init", help="copy the shipped configs (daemon, vehicle, DBC, Zenoh json5, systemd unit) "
+                                    "into DIR for editing, then exit")
+    i.add_argument("dir", metavar="DIR", help="folder to write them to (made if missing), e.g. /etc/depth-bridge")
+    i.add_argument("--force", action="store_true", help="overwrite files that already exist in DIR")
+    i.set_defaults(func=cmd_init, verbose=False)
     return ap
 
 

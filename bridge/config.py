@@ -15,8 +15,48 @@ from pathlib import Path
 from typing import Any, Iterable
 
 REQUIRED = object()
-REPO_ROOT = Path(__file__).resolve().parent.parent
-CONFIG_DIR = REPO_ROOT / "config"
+
+
+def _shipped_dir() -> Path:
+    """The folder of the shipped configs: the package bridge.shipped, found with importlib.resources.
+
+    pyproject.toml installs the repository's config/ as bridge.shipped; an
+    editable install maps the package to config/ itself, so a checkout reads
+    its own files.  A checkout that is only on sys.path, not installed, has
+    nothing mapping that name, and its config/ is found beside bridge/.
+    """
+    from importlib import resources
+    try:
+        where = resources.files("bridge.shipped")
+    except ModuleNotFoundError:
+        return Path(__file__).resolve().parent.parent / "config"
+    return Path(where)      # pip installs packages as folders on disk, never zipped
+
+
+CONFIG_DIR = _shipped_dir()
+# The kinds of file shipped in CONFIG_DIR, as pyproject.toml's package-data for bridge.shipped:
+# daemon and vehicle configs, the DBC, the Zenoh json5 files and the systemd unit.
+SHIPPED_SUFFIXES = (".toml", ".dbc", ".json5", ".service")
+
+
+def shipped_files() -> list[Path]:
+    """The shipped data files in CONFIG_DIR, sorted by name (what `depth-bridge init` copies)."""
+    return sorted(p for p in CONFIG_DIR.iterdir() if p.is_file() and p.suffix in SHIPPED_SUFFIXES)
+
+
+def resolve_beside(name: str | Path, config_path: str | Path | None) -> Path:
+    """A file a config names (the [zenoh] config_file; can_db.resolve_dbc does the same for the DBC):
+    as given if absolute, else beside that config file, else in the shipped data (CONFIG_DIR); if
+    neither holds it, the path beside the config, so a refusal names the file the reader would look for."""
+    p = Path(name)
+    if p.is_absolute():
+        return p
+    if config_path is None:
+        return CONFIG_DIR / p
+    beside = Path(config_path).parent / p
+    if beside.exists() or not (CONFIG_DIR / p).exists():
+        return beside
+    return CONFIG_DIR / p
 
 
 class ConfigError(ValueError):

@@ -29,7 +29,7 @@ import re
 from pathlib import Path
 from typing import Any
 
-from .config import ConfigError
+from .config import ConfigError, resolve_beside
 
 SCHEMA_VERSION = 1
 MODES = ("client", "peer", "router")
@@ -172,7 +172,7 @@ def daemon_session_config(raw: dict, src: Path):
     cf = z["config_file"]
     return session_config(
         mode=z["mode"], connect=z["connect"], listen=z["listen"],
-        config_file=(Path(src).parent / cf) if cf else None, lease_s=z["lease_s"],
+        config_file=resolve_beside(cf, src) if cf else None, lease_s=z["lease_s"],
         multicast_scouting=z["multicast_scouting"], gossip=z["gossip"], where=f"{src}: [zenoh]")
 
 
