@@ -274,8 +274,8 @@ def test_param_list_and_set_round_trip(procs, tmp_path, mav_client):
     gcs.mav.command_long_send(255, 191, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0, 0)
     ack = recv_until(gcs, lambda m: m.get_type() == "COMMAND_ACK", 3)
     assert ack is not None and ack.result == mavlink.MAV_RESULT_UNSUPPORTED
-    time.sleep(0.3)
-    assert "param CTL_K_PI" in procs.log("bridge") and "refused" in procs.log("bridge")
+    assert sitl.wait_for(lambda: "param CTL_K_PI" in procs.log("bridge") and "refused" in procs.log("bridge"),
+                         5), procs.log("bridge")
 
 
 def test_mavlink_setpoint_is_used_and_refused_out_of_range_or_from_a_stranger(procs, tmp_path, mav_client):

@@ -1,5 +1,6 @@
 """make demo's orchestration: Ctrl-C stops everything, no process left behind."""
 import os
+import select
 import signal
 import subprocess
 import sys
@@ -37,9 +38,18 @@ def test_ctrl_c_stops_the_demo_and_both_processes(tmp_path):
         time.sleep(0.2)
         kids = _children(p.pid)
     assert len(kids) == 2, "the demo should run the vehicle and the daemon as two processes"
-    time.sleep(2.0)
+    # Interrupted in flight: once the daemon says it has the vehicle (the demo shows its log).
+    seen, end = [], time.monotonic() + 30
+    while time.monotonic() < end and not any("in control at" in ln for ln in seen):
+        if select.select([p.stdout], [], [], 0.5)[0]:
+            line = p.stdout.readline()
+            if not line:
+                break
+            seen.append(line)
+    assert any("in control at" in ln for ln in seen), "".join(seen)
     os.killpg(p.pid, signal.SIGINT)
     out, _ = p.communicate(timeout=15)
+    out = "".join(seen) + out
     assert p.returncode == 130, out
     assert "interrupted" in out
     time.sleep(0.2)

@@ -150,8 +150,11 @@ def test_the_loop_wakes_once_per_tick_not_per_datagram(tmp_path):
         bridge = sitl.start(["-m", "bridge.cli", "run", "--config", str(bcfg), "--duration", "30",
                              "--stats", str(tmp_path / f"{receive}.json")], log_path=tmp_path / f"{receive}.log")
         try:
-            time.sleep(3.0)                  # imports, design, the vehicle's first samples
-            assert bridge.poll() is None, (tmp_path / f"{receive}.log").read_text()[-2000:]
+            blog = tmp_path / f"{receive}.log"
+            # in control: imports, design and the vehicle's first samples are behind it
+            assert sitl.wait_for(lambda: blog.exists() and "in control at" in blog.read_text(), 30), \
+                blog.read_text()[-2000:] if blog.exists() else "no log"
+            assert bridge.poll() is None, blog.read_text()[-2000:]
             a = main_thread_wakeups(bridge.pid)
             time.sleep(window_s)
             woke[receive] = (main_thread_wakeups(bridge.pid) - a) / window_s

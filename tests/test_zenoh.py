@@ -6,6 +6,7 @@ router); multicast scouting and gossip are off everywhere.
 """
 import json
 import signal
+import socket
 import subprocess
 import time
 
@@ -18,6 +19,14 @@ from tests.test_zenoh_helpers import Collector, bridge_stats, daemon_config, jso
 from tests.test_zenoh_helpers import zs  # noqa: F401  (fixture)
 
 pytestmark = pytest.mark.integration
+
+
+def _listening(port):
+    try:
+        socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
+        return True
+    except OSError:
+        return False
 
 
 def _wait_exit(p, timeout_s):
@@ -167,7 +176,7 @@ def test_depth_watch_as_the_router_shows_a_fleet_and_a_vehicle_going_away(procs,
     rec = tmp_path / "fleet.jsonl"
     w = procs.start(watch_cmd("--listen", f"tcp/127.0.0.1:{zport}", "--duration", "30", "--interval", "0.5",
                               "--record", str(rec)), "watch")
-    time.sleep(0.8)
+    assert sitl.wait_for(lambda: _listening(zport), 15), procs.log("watch")      # the router is up
     bridges = {}
     for name, depth in (("auv1", 3.0), ("auv2", 7.0)):
         uport = sitl.free_udp_port()
