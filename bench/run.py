@@ -152,7 +152,7 @@ def bench_step_options(opts) -> dict:
     """The step of the study's option sets on the paper's profile, timed batch by batch in turn."""
     from controller import make_controller
     from controller.profiles import paper_profile
-    from sim.compare import controller_params
+    from controller.presets import preset_params as controller_params
     batch, n_batches = opts.step_batch, max(30, opts.step_batches // 5)
     sets = (("paper", 0.0), ("scheduled", 0.0), ("preview", 0.0), ("preview", 0.2))
     # a climb: the setpoint moves, the feedforward and the identifier work (not a constant)

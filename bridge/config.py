@@ -260,112 +260,32 @@ def load(path: str | Path, schema: Iterable[Section]) -> dict[str, dict[str, Any
 
 # --- the sections shared by the daemon and the simulator --------------------
 
-CONTROLLER = Section("controller", (
-    Key("g_m_s2", float, 9.81, 9.0, 10.0, doc="gravity in the design (Table 1)"),
-    Key("k_tank_1_s", float, 8e-3, 1e-5, 1.0, doc="inverse time constant of the tank model C1 (Table 1)"),
-    Key("tau_f_s", float, 80.8725, 0.1, 1e5, doc="complementary split time constant (Table 1)"),
-    Key("k_pi", float, 0.1201, 1e-6, 1e3, doc="PI gain K_PI, N per (m s) (Table 1)"),
-    Key("tau_pi_s", float, 30.0, 0.01, 1e5, doc="PI zero time constant (Table 1)"),
-    Key("aw_pole_1_s", float, 0.3, 1e-3, 100.0, doc="pole of A(s) and B(s), eq. (26)"),
-    Key("force_limit_n", float, None, 0.01, 1e4, nullable=True,
-        doc="PI saturation; omitted or \"auto\": the actuators' force authority"),
-    Key("rate_hz", float, 10.0, 1.0, 1000.0, doc="control rate"),
-    Key("allocation", str, "complementary", choices=("complementary", "thrusters-only", "applied"),
-        doc="complementary: the paper's split; thrusters-only: P1 = 0, P2 = 1; applied: the thrusters take "
-            "u_c minus what the applied ballast makes through C1"),
-    # --- beyond the paper (controller/beyond.py, controller/ardusub.py); defaults: the paper ------------
-    Key("law", str, "complementary", choices=("complementary", "ardusub"),
-        doc="complementary: the paper's PI and split; ardusub: thrusters-only ALT_HOLD-style cascade"),
-    Key("pwm_quantiser", str, "nearest", choices=("nearest", "sigma-delta"),
-        doc="nearest: eq. (32); sigma-delta: error feedback, the mean thrust follows the demand"),
-    Key("pwm_sd_leak_s", float, 0.0, 0.0, 1e4, doc="sigma-delta memory time constant (0: no leak)"),
-    Key("ballast_quantiser", str, "nearest", choices=("nearest", "sigma-delta"),
-        doc="nearest: eq. (31); sigma-delta: error feedback through the tank model C1"),
-    Key("ballast_min_on_s", float, 0.0, 0.0, 3600.0, doc="valve/pump minimum on time (0: one tick)"),
-    Key("ballast_min_off_s", float, 0.0, 0.0, 3600.0, doc="valve/pump minimum off time (0: one tick)"),
-    Key("tank_design", str, "leaky", choices=("leaky", "integrating"),
-        doc="C1 = g/(s + k) (eq. 15) or g/s (a tank that holds its water); P1 is designed to match"),
-    Key("feedforward", str, "none", choices=("none", "model", "adaptive"),
-        doc="model: reference filter with T = M/beta and model feedforward; adaptive: M, beta identified online"),
-    Key("model_mass_kg", float, 66.0, 1.0, 1e4, doc="M = M_I + M_A of the feedforward model (prior if adaptive)"),
-    Key("model_damping_n_s_m", float, 15.8, 0.01, 1e4, doc="beta of the feedforward model (prior if adaptive)"),
-    Key("ff_filter_s", float, 1.0, 0.01, 1e3, doc="second time constant of the reference filter"),
-    Key("damping_n_s_m", float, 0.0, 0.0, 1e4, doc="extra damping on the heave-rate error (0: none)"),
-    Key("damping_schedule", str, "fixed", choices=("fixed", "match"),
-        doc="match (needs feedforward = adaptive): add the damping that gives the identified vehicle the "
-            "design model's M/beta, at least damping_n_s_m"),
-    Key("pi_schedule", str, "fixed", choices=("fixed", "match"),
-        doc="match (needs feedforward = adaptive): slow the PI to the identified vehicle's M/beta "
-            "(tau_pi x r, k_pi / r^2, r = (M/beta) / (model M/beta) in [1, 3])"),
-    Key("preview", str, "none", choices=("none", "setpoint"),
-        doc="setpoint (needs feedforward = model or adaptive): drive the reference by the planned setpoint "
-            "(source = profile or paper) its own lag ahead; a live setpoint has no future and is used as is"),
-    Key("depth_filter", str, "none", choices=("none", "model"),
-        doc="model: the loop runs on depth filtered through the heave model and the force applied "
-            "(a Kalman filter that also estimates the unknown steady force)"),
-    Key("depth_filter_force_walk_n", float, 1e-4, 1e-9, 100.0,
-        doc="how fast the depth filter lets the unknown force wander, N/sqrt(s)"),
-    Key("depth_delay_s", float, 0.0, 0.0, 2.0,
-        doc="the depth sensor's own delay, s (needs depth_filter = model): the filter runs that far "
-            "behind and predicts to now with the forces applied since; the identifier pairs each depth "
-            "with the force of its time"),
-    Key("ardusub_pos_p", float, 3.0, 0.0, 100.0, doc="PSC_POSZ_P, 1/s"),
-    Key("ardusub_accel_max_m_s2", float, 1.0, 0.0, 100.0, doc="PILOT_ACCEL_Z (100 cm/s^2)"),
-    Key("ardusub_speed_max_m_s", float, 5.0, 0.01, 100.0, doc="PILOT_SPEED_UP/DN (500 cm/s)"),
-    Key("ardusub_vel_p", float, 8.0, 0.0, 1000.0, doc="PSC_VELZ_P"),
-    Key("ardusub_vel_i", float, 0.0, 0.0, 1000.0, doc="PSC_VELZ_I"),
-    Key("ardusub_vel_imax", float, 1000.0, 0.0, 1e5, doc="PSC_VELZ_IMAX, cm/s^2"),
-    Key("ardusub_vel_filt_hz", float, 5.0, 0.0, 1000.0, doc="PSC_VELZ_FLTE (0: no filter)"),
-    Key("ardusub_acc_p", float, 0.5, 0.0, 100.0, doc="PSC_ACCZ_P"),
-    Key("ardusub_acc_i", float, 0.1, 0.0, 100.0, doc="PSC_ACCZ_I"),
-    Key("ardusub_acc_d", float, 0.0, 0.0, 100.0, doc="PSC_ACCZ_D"),
-    Key("ardusub_acc_imax", float, 100.0, 0.0, 1e4, doc="PSC_ACCZ_IMAX (raised to 500 to overpower hover)"),
-    Key("ardusub_acc_filt_hz", float, 20.0, 0.0, 1000.0, doc="PSC_ACCZ_FLTE (0: no filter)"),
-    Key("ardusub_thr_filt_hz", float, 2.0, 0.0, 1000.0, doc="throttle low-pass (POSCONTROL_THROTTLE_CUTOFF_FREQ_HZ)"),
-    Key("estimator_noise_m", float, 0.002, 1e-6, 10.0, doc="depth noise the heave-rate Kalman filter assumes"),
-    Key("estimator_jerk_m_s3", float, 0.5, 1e-6, 1e3, doc="white-jerk intensity of the Kalman filter's model"),
-))
+def _option_keys(section: str) -> tuple[Key, ...]:
+    """One Key per controller option of the section, from its declaration (controller/options.py)."""
+    from controller.design import OPTIONS
+    return tuple(Key(o.name, o.type, o.default, o.min, o.max, o.choices, o.doc, o.nullable)
+                 for o in OPTIONS if o.section == section)
 
-ACTUATORS = Section("actuators", (
-    Key("alpha1_kg_s", float, 1e-4, 1e-7, 1.0, doc="ballast flow per command unit, eq. (29)"),
-    Key("alpha2_n", float, 0.343, 1e-4, 100.0, doc="thrust per PWM percent, eq. (30)"),
-    Key("pwm_step_pct", int, 10, 1, 100),
-    Key("pwm_max_pct", int, 100, 1, 100),
-    Key("tank_min_kg", float, 0.0, 0.0, 100.0, doc="the tank as the controller's model knows it: empty"),
-    Key("tank_max_kg", float, 0.35, 0.0, 100.0, doc="... full"),
-    Key("tank_initial_kg", float, 0.0, 0.0, 100.0, doc="... the water in it at start"),
-))
 
-_PASSED_THROUGH = ("law", "pwm_quantiser", "pwm_sd_leak_s", "ballast_quantiser", "ballast_min_on_s",
-                   "ballast_min_off_s", "tank_design", "feedforward", "model_mass_kg", "model_damping_n_s_m",
-                   "ff_filter_s", "damping_n_s_m", "damping_schedule", "pi_schedule", "preview",
-                   "depth_filter", "depth_filter_force_walk_n", "depth_delay_s", "ardusub_pos_p", "ardusub_accel_max_m_s2",
-                   "ardusub_speed_max_m_s", "ardusub_vel_p", "ardusub_vel_i", "ardusub_vel_imax",
-                   "ardusub_vel_filt_hz", "ardusub_acc_p", "ardusub_acc_i", "ardusub_acc_d", "ardusub_acc_imax",
-                   "ardusub_acc_filt_hz", "ardusub_thr_filt_hz", "estimator_noise_m", "estimator_jerk_m_s3")
+CONTROLLER = Section("controller", _option_keys("controller"))
+ACTUATORS = Section("actuators", _option_keys("actuators"))
 
 
 def controller_params(cfg: dict[str, dict[str, Any]], source: str = "config"):
-    """ControllerParams from the [controller] and [actuators] sections."""
-    from controller.design import ControllerParams
-    c, a = cfg["controller"], cfg["actuators"]
+    """ControllerParams from the [controller] and [actuators] sections (a key left out: its default)."""
+    from controller.design import OPTIONS, ControllerParams
+    a = cfg["actuators"]
     if a["pwm_max_pct"] % a["pwm_step_pct"]:
         raise ConfigError(f"{source}: [actuators] pwm_max_pct = {a['pwm_max_pct']} is not a multiple of "
                           f"pwm_step_pct = {a['pwm_step_pct']}")
-    lo, hi, m0 = (a.get("tank_min_kg", 0.0), a.get("tank_max_kg", 0.35), a.get("tank_initial_kg", 0.0))
+    values = {o.name: cfg[o.section].get(o.name, o.default) for o in OPTIONS}
+    lo, hi, m0 = values["tank_min_kg"], values["tank_max_kg"], values["tank_initial_kg"]
     if not lo < hi:
         raise ConfigError(f"{source}: [actuators] tank_max_kg = {hi} must be above tank_min_kg = {lo}")
     if not lo <= m0 <= hi:
         raise ConfigError(f"{source}: [actuators] tank_initial_kg = {m0} is outside [tank_min_kg, tank_max_kg] "
                           f"= [{lo:g}, {hi:g}]")
-    extra = {k: c[k] for k in _PASSED_THROUGH if k in c}
-    return ControllerParams(
-        g_m_s2=c["g_m_s2"], k_tank_1_s=c["k_tank_1_s"], tau_f_s=c["tau_f_s"], k_pi=c["k_pi"],
-        tau_pi_s=c["tau_pi_s"], aw_pole_1_s=c["aw_pole_1_s"], alpha1_kg_s=a["alpha1_kg_s"],
-        alpha2_n=a["alpha2_n"], pwm_step_pct=a["pwm_step_pct"], pwm_max_pct=a["pwm_max_pct"],
-        force_limit_n=c["force_limit_n"], rate_hz=c["rate_hz"], allocation=c["allocation"],
-        tank_min_kg=lo, tank_max_kg=hi, tank_initial_kg=m0, **extra,
-    )
+    return ControllerParams(**values)
 
 
 def check_design(cfg: dict, source: str):

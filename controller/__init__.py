@@ -4,12 +4,17 @@
 every controller has the same ``step(z_d, z) -> ControlOutput``, ``reset()``,
 ``state()`` and ``retune(params)``:
 
-* the paper's complementary controller (``ComplementaryController``) when
-  every option beyond the paper is at its default (``params.is_paper``),
-* ``AugmentedController`` (controller/beyond.py) for the complementary law
-  with any option beyond the paper (applied allocation, quantisers with
-  memory, dwell times, integrating-tank design, rate feedforward),
+* the paper's complementary controller (``ComplementaryController``,
+  controller/complementary.py) when every option beyond the paper is at a
+  paper value (``params.is_paper``),
+* ``ComposedController`` (controller/composed.py) for the complementary
+  law with any option beyond the paper, each option a part
+  (controller/parts/: allocation, quantisers, reference and preview,
+  damping, PI schedule, depth filter) chosen by ``controller.parts.build``,
 * ``ArduSubDepthController`` (controller/ardusub.py) for ``law = "ardusub"``.
+
+Every parameter and option is declared once, in ``ControllerParams``
+(controller/design.py, with controller/options.py).
 """
 from __future__ import annotations
 
@@ -24,8 +29,8 @@ def make_controller(params: ControllerParams | None = None):
         return ArduSubDepthController(p)
     if p.is_paper:
         return ComplementaryController(p)
-    from .beyond import AugmentedController
-    return AugmentedController(p)
+    from .composed import ComposedController
+    return ComposedController(p)
 
 
 __all__ = ["make_controller", "ComplementaryController", "ControlOutput", "ControllerParams"]

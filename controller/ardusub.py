@@ -48,10 +48,10 @@ from __future__ import annotations
 import math
 
 from .complementary import ControlOutput
-from .design import ControllerParams, RATE_RANGE_HZ, check_options
+from .design import ControllerParams, check_options
 from .estimator import DepthKalman
 from .quantise import quantise_pwm
-from .quantise_memory import SigmaDeltaPWM
+from .parts.quantisers import SigmaDeltaPWM
 
 SURFACE_MAX_THR = 0.1          # ArduSub SURFACE_MAX_THR default
 HOVER_THROTTLE = 0.5           # MOT_THST_HOVER, forced to 0.5 on a Sub ("ROVs are neutral buoyancy")
@@ -97,15 +97,9 @@ class ArduSubDepthController:
         self.reset()
 
     def _load(self, p: ControllerParams) -> None:
-        check_options(p)
+        check_options(p)                  # the declared ranges: the rate, the estimator's noise and jerk, ...
         if p.law != "ardusub":
             raise ValueError(f"law {p.law!r}: ArduSubDepthController is law 'ardusub'")
-        lo, hi = RATE_RANGE_HZ
-        if not lo <= p.rate_hz <= hi:
-            raise ValueError(f"control rate {p.rate_hz} Hz is outside [{lo:g}, {hi:g}] Hz")
-        for name in ("estimator_noise_m", "estimator_jerk_m_s3"):
-            if not getattr(p, name) > 0.0:
-                raise ValueError(f"{name} = {getattr(p, name)!r} must be > 0")
         est = DepthKalman(p.rate_hz, p.estimator_noise_m, p.estimator_jerk_m_s3)
         self.params = p
         self.rate_hz = p.rate_hz
@@ -127,7 +121,7 @@ class ArduSubDepthController:
         old = getattr(self, "_pwm", None)
         self._pwm = SigmaDeltaPWM(p.alpha2_n, p.pwm_step_pct, p.pwm_max_pct, p.pwm_sd_leak_s, p.rate_hz)
         if old is not None:
-            self._pwm.e = max(-self._pwm.half_step_n, min(self._pwm.half_step_n, old.e))
+            self._pwm.take_over(old)
 
     def reset(self) -> None:
         self._est = self._est_new
@@ -169,10 +163,8 @@ class ArduSubDepthController:
             raise ValueError("the control rate cannot be changed while running")
         est = self._est
         self._load(params)                     # raises before anything changes
-        new = self._est_new
-        new.z, new.w, new.a, new.started = est.z, est.w, est.a, est.started
-        new.ticks_since_sample = est.ticks_since_sample
-        self._est = new
+        self._est_new.take_over(est)
+        self._est = self._est_new
         self._ia = max(-self._acc_imax, min(self._acc_imax, self._ia))
         self._iv = max(-self._vel_imax, min(self._vel_imax, self._iv))
 

@@ -22,7 +22,8 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-from .design import ControllerParams, DiscreteDesign, DiscreteFilter, make_discrete
+from .cascade import cascade, next_outputs, reseat, unpack
+from .design import ControllerParams, DiscreteDesign, make_discrete
 from .quantise import quantise_ballast, quantise_pwm
 
 
@@ -38,35 +39,15 @@ class ControlOutput(NamedTuple):
     saturated: bool        # the PI's output hit the force limit
 
 
-def cascade(c, s: list, x: float) -> float:
-    """Run one or two first-order sections (coefficients c = b0, b1, a1[, b0, b1, a1],
-    states s, updated in place) on input x; returns the output.  Plain floats."""
-    y = c[0] * x + s[0]
-    s[0] = c[1] * x - c[2] * y
-    if len(c) == 6:
-        x = y
-        y = c[3] * x + s[1]
-        s[1] = c[4] * x - c[5] * y
-    return y
-
-
-def _unpack(f: DiscreteFilter) -> tuple[float, ...]:
-    flat: list[float] = []
-    for s in f.sections:
-        flat += [s.b0, s.b1, s.a1]
-    return tuple(flat)
-
-
 class ComplementaryController:
     """Owns its state; stepped once per control period; can be reset and retuned.
 
     This class is the paper's controller and nothing else: a parameter set
     that selects an option beyond the paper (``ControllerParams.is_paper``
-    false) is refused rather than silently ignored; build those with
-    ``controller.make_controller``.
+    false) is refused rather than silently ignored; ``controller.make_controller``
+    builds those (controller/composed.py).
     """
 
-    _paper_only = True
     preview_s = 0.0          # how far ahead the step wants the setpoint (0: it does not look ahead)
 
     def __init__(self, params: ControllerParams | None = None):
@@ -76,20 +57,20 @@ class ComplementaryController:
         self.reset()
 
     def _refuse_options(self, params: ControllerParams) -> None:
-        if self._paper_only and not params.is_paper:
+        if not params.is_paper:
             raise ValueError("these parameters select options beyond the paper (law, allocation 'applied', "
-                             "quantisers, dwell, tank design, feedforward): use controller.make_controller()")
+                             "quantisers, dwell, tank design, feedforward, ...): use controller.make_controller()")
 
     # -- set-up (not on the hot path) -----------------------------------------
     def _load(self, dd: DiscreteDesign) -> None:
         self.discrete = dd
         self.params = dd.design.params
         p = self.params
-        (self._a_b0, self._a_b1, self._a_a1) = _unpack(dd.A)
-        (self._b_b0, self._b_b1, self._b_a1) = _unpack(dd.B)
+        (self._a_b0, self._a_b1, self._a_a1) = unpack(dd.A)
+        (self._b_b0, self._b_b1, self._b_a1) = unpack(dd.B)
         self._inv_1mb0 = 1.0 / (1.0 - self._b_b0)
-        self._p1 = _unpack(dd.P1)
-        self._p2 = _unpack(dd.P2)
+        self._p1 = unpack(dd.P1)
+        self._p2 = unpack(dd.P2)
         if len(self._p1) not in (3, 6) or len(self._p2) not in (3, 6):
             raise ValueError("P1 and P2 must be of order 1 or 2")
         self._limit = p.effective_force_limit_n
@@ -139,36 +120,20 @@ class ComplementaryController:
         b_next = self._b_b0 * uc + self._sb
         same_split = (params.allocation == self.params.allocation
                       and len(dd.P1.sections) * 3 == len(self._p1) and len(dd.P2.sections) * 3 == len(self._p2))
-        p1_next = self._next_outputs(self._p1, self._s1, uc)
-        p2_next = self._next_outputs(self._p2, self._s2, uc)
+        p1_next = next_outputs(self._p1, self._s1, uc)
+        p2_next = next_outputs(self._p2, self._s2, uc)
         self._load(dd)
         self._sa = a_next - self._a_b0 * e
         self._sb = b_next - self._b_b0 * uc
         if same_split:
-            self._s1 = self._reseat(self._p1, p1_next, uc)
-            self._s2 = self._reseat(self._p2, p2_next, uc)
+            self._s1 = reseat(self._p1, p1_next, uc)
+            self._s2 = reseat(self._p2, p2_next, uc)
         else:
             # A new allocation has no old output to continue: its split starts at
             # rest.  The force command u_c itself still continues without a bump
             # (and to complementary, a high-pass at rest passes all of it at once).
             self._s1 = [0.0, 0.0]
             self._s2 = [0.0, 0.0]
-
-    @staticmethod
-    def _next_outputs(coef, states, x):
-        ys = []
-        for i in range(len(coef) // 3):
-            x = coef[3 * i] * x + states[i]
-            ys.append(x)
-        return ys
-
-    @staticmethod
-    def _reseat(coef, ys, x):
-        states = [0.0, 0.0]
-        for i in range(len(coef) // 3):
-            states[i] = ys[i] - coef[3 * i] * x
-            x = ys[i]
-        return states
 
     # -- the hot path ---------------------------------------------------------
     def step(self, depth_setpoint_m: float, depth_m: float, setpoint_ahead_m: float | None = None,

@@ -21,16 +21,9 @@ import math
 from dataclasses import dataclass, field, replace
 from typing import Sequence
 
-ALLOCATIONS = ("complementary", "thrusters-only", "applied")
-LAWS = ("complementary", "ardusub")
-PWM_QUANTISERS = ("nearest", "sigma-delta")
-BALLAST_QUANTISERS = ("nearest", "sigma-delta")
-TANK_DESIGNS = ("leaky", "integrating")
-FEEDFORWARDS = ("none", "model", "adaptive")
-DAMPING_SCHEDULES = ("fixed", "match")
-DEPTH_FILTERS = ("none", "model")
-PI_SCHEDULES = ("fixed", "match")
-PREVIEWS = ("none", "setpoint")
+from .options import declared, option
+
+RATE_RANGE_HZ = (1.0, 1000.0)    # the control rates a design is made for
 
 
 @dataclass(frozen=True)
@@ -97,7 +90,7 @@ def _horner(coef, s, y):
 
 @dataclass(frozen=True)
 class ControllerParams:
-    """Parameters of the complementary controller (paper Table 1 and eqs. 26-30).
+    """Parameters of the complementary controller (paper Table 1 and eqs. 26-30) and its options.
 
     ``force_limit_n`` is the saturation of the anti-windup PI (Fig. 5).
     ``None`` means: take it from the actuators' force authority, that is
@@ -106,112 +99,105 @@ class ControllerParams:
     the integrating one), or the thrusters alone when they take all of
     the force.
 
-    Everything after ``allocation`` is beyond the paper (controller/beyond.py,
-    controller/ardusub.py); the defaults are the paper's controller, exactly:
-
-    * ``law``: "complementary" (the paper's PI and split) or "ardusub"
-      (a thrusters-only cascade in the manner of ArduSub's ALT_HOLD).
-    * ``allocation = "applied"``: the ballast gets P1 u_c as in the paper,
-      the thrusters get u_c minus the force the *applied* ballast flow makes
-      through the model C1 (simulated with the tank limits below).
-    * ``pwm_quantiser = "sigma-delta"``: error feedback on the PWM command
-      (time-averaged thrust follows the demand below one PWM step);
-      ``pwm_sd_leak_s`` > 0 forgets the accumulated error with that time
-      constant (0: a pure first-order sigma-delta).
-    * ``ballast_quantiser = "sigma-delta"``: error feedback on the ballast
-      through C1 (the tank mass follows what P1 u_c would have put in it);
-      ``ballast_min_on_s`` / ``ballast_min_off_s``: dwell times of the valve
-      (any quantiser).
-    * ``tank_design``: C1 = g/(s + k) (the paper, eq. 15) or g/s (a tank that
-      holds its water); P1 is then designed so that C1 P1 + C2 P2 = 1.
-    * ``tank_min_kg``, ``tank_max_kg``, ``tank_initial_kg``: the tank as the
-      model knows it (the applied allocation cannot eject from an empty tank).
-    * ``feedforward = "model"``: the PI tracks the setpoint through a reference
-      filter 1/((T s + 1)(ff_filter_s s + 1)) with T = model_mass_kg /
-      model_damping_n_s_m (the vehicle's own coasting time constant), and the
-      model's force along that reference, M z_r'' + beta z_r', is added to the
-      PI's output (controller/beyond.py says why this is impulse-optimal);
-      ``"adaptive"``: the same with M and beta identified online
-      (controller/identify.py), starting from the model values.
-    * ``damping_n_s_m`` > 0: adds D (z_r' - w_hat) to the force command, w_hat
-      from the depth-only Kalman filter (controller/estimator.py): damping for
-      vehicles whose own beta leaves the PI loop with little phase margin.
-      ``damping_schedule = "match"`` (with ``feedforward = "adaptive"``)
-      schedules it from the identified vehicle: D = M_hat beta_m / M_m -
-      beta_hat (at least ``damping_n_s_m``), which gives the vehicle the
-      design model's time constant M/beta and so the PI its designed margin.
-    * ``pi_schedule = "match"`` (with ``adaptive``): for a vehicle that coasts
-      r times longer than the model (M/beta), the PI's zero and crossover
-      move down by r: tau' = r tau_pi_s, K' = k_pi / r^2 (r in [1, 3]).
-    * ``preview = "setpoint"`` (with ``model`` or ``adaptive``): the reference
-      filter is driven by the setpoint its own lag ahead (T + ff_filter_s
-      seconds; the caller passes it to the step), so on a planned profile it
-      no longer lags, and its lag T = M/beta is no longer capped at the
-      model's: the feedforward never brakes (controller/beyond.py).
-    * ``depth_delay_s`` (with ``depth_filter = "model"``): the depth sensor's
-      own delay (rounded to ticks): the model filter runs that far behind
-      and brings its estimate to now through the forces applied since, and
-      the identifier pairs each depth with the force of its own time.
-    * ``depth_filter = "model"``: the loop runs on depth filtered through the
-      heave model (identified, with ``adaptive``) and the force applied, a
-      Kalman filter with an unknown steady force that wanders at
-      ``depth_filter_force_walk_n`` N/sqrt(s) (controller/estimator.py).
-    * ``ardusub_*``: gains and limits of the ArduSub-style baseline (ArduSub
-      4.x defaults, see controller/ardusub.py); ``estimator_*``: the Kalman
-      filter that gives it velocity and acceleration from depth alone.
+    Each field is declared once, with ``option``: default, doc, allowed
+    values, config section, and (``paper=``) the values that leave the
+    paper's controller as it is.  The defaults are the paper's controller,
+    exactly.  The checks (``check_options``), ``is_paper`` and the config
+    keys of ``[controller]`` and ``[actuators]`` (bridge/config.py) are made
+    from these declarations (``OPTIONS``).  What each option beyond the
+    paper does is said by the part that implements it (controller/parts/).
     """
 
-    g_m_s2: float = 9.81
-    k_tank_1_s: float = 8e-3
-    tau_f_s: float = 80.8725
-    k_pi: float = 0.1201          # N per (m s): the PI gain K_PI of Table 1
-    tau_pi_s: float = 30.0
-    aw_pole_1_s: float = 0.3      # the pole of A(s) and B(s), eq. (26)
-    alpha1_kg_s: float = 1e-4     # ballast flow per command unit, eq. (29)
-    alpha2_n: float = 0.343       # thrust per PWM percent, eq. (30)
-    pwm_step_pct: int = 10
-    pwm_max_pct: int = 100
-    force_limit_n: float | None = None
-    rate_hz: float = 10.0
-    allocation: str = "complementary"
-    # --- beyond the paper (defaults: the paper's controller) ---------------------
-    law: str = "complementary"
-    pwm_quantiser: str = "nearest"
-    pwm_sd_leak_s: float = 0.0
-    ballast_quantiser: str = "nearest"
-    ballast_min_on_s: float = 0.0
-    ballast_min_off_s: float = 0.0
-    tank_design: str = "leaky"
-    tank_min_kg: float = 0.0
-    tank_max_kg: float = 0.35
-    tank_initial_kg: float = 0.0
-    feedforward: str = "none"
-    model_mass_kg: float = 66.0
-    model_damping_n_s_m: float = 15.8
-    ff_filter_s: float = 1.0
-    damping_n_s_m: float = 0.0            # extra damping: D (z_r' - w_hat) added to the force command
-    damping_schedule: str = "fixed"       # "match": D from the identified M and beta (gain scheduling)
-    depth_filter: str = "none"            # "model": the loop runs on depth filtered through the heave model
-    depth_filter_force_walk_n: float = 1e-4   # N/sqrt(s): how fast the unknown force may wander
-    depth_delay_s: float = 0.0            # the depth sensor's own delay, compensated by the model filter
-    pi_schedule: str = "fixed"            # "match": the PI slowed to the identified vehicle's M/beta
-    preview: str = "none"                 # "setpoint": the reference driven by the planned setpoint ahead
+    # --- the paper's design, Table 1 ------------------------------------------------------
+    g_m_s2: float = option(9.81, "gravity in the design (Table 1)", min=9.0, max=10.0)
+    k_tank_1_s: float = option(8e-3, "inverse time constant of the tank model C1 (Table 1)", min=1e-5, max=1.0)
+    tau_f_s: float = option(80.8725, "complementary split time constant (Table 1)", min=0.1, max=1e5)
+    k_pi: float = option(0.1201, "PI gain K_PI, N per (m s) (Table 1)", min=1e-6, max=1e3)
+    tau_pi_s: float = option(30.0, "PI zero time constant (Table 1)", min=0.01, max=1e5)
+    aw_pole_1_s: float = option(0.3, "pole of A(s) and B(s), eq. (26)", min=1e-3, max=100.0)
+    alpha1_kg_s: float = option(1e-4, "ballast flow per command unit, eq. (29)", section="actuators",
+                                min=1e-7, max=1.0)
+    alpha2_n: float = option(0.343, "thrust per PWM percent, eq. (30)", section="actuators", min=1e-4, max=100.0)
+    pwm_step_pct: int = option(10, "PWM quantisation step, percent, eq. (32)", section="actuators", min=1, max=100)
+    pwm_max_pct: int = option(100, "PWM command at full thrust, percent (a multiple of pwm_step_pct)",
+                              section="actuators", min=1, max=100)
+    force_limit_n: float | None = option(None, "PI saturation; omitted or \"auto\": the actuators' force authority",
+                                         min=0.01, max=1e4)
+    rate_hz: float = option(10.0, "control rate", min=RATE_RANGE_HZ[0], max=RATE_RANGE_HZ[1])
+    allocation: str = option(
+        "complementary", "complementary: the paper's split; thrusters-only: P1 = 0, P2 = 1; applied: the "
+        "thrusters take u_c minus what the applied ballast makes through C1 (controller/parts/allocation.py)",
+        choices=("complementary", "thrusters-only", "applied"), paper=("complementary", "thrusters-only"))
+    # --- beyond the paper (defaults: the paper's controller) ---------------------------------
+    law: str = option("complementary", "complementary: the paper's PI and split; ardusub: thrusters-only "
+                      "ALT_HOLD-style cascade (controller/ardusub.py)",
+                      choices=("complementary", "ardusub"), paper=("complementary",))
+    pwm_quantiser: str = option("nearest", "nearest: eq. (32); sigma-delta: error feedback, the mean thrust "
+                                "follows the demand (controller/parts/quantisers.py)",
+                                choices=("nearest", "sigma-delta"), paper=("nearest",))
+    pwm_sd_leak_s: float = option(0.0, "sigma-delta memory time constant (0: no leak)", min=0.0, max=1e4)
+    ballast_quantiser: str = option("nearest", "nearest: eq. (31); sigma-delta: error feedback through the "
+                                    "tank model C1", choices=("nearest", "sigma-delta"), paper=("nearest",))
+    ballast_min_on_s: float = option(0.0, "valve/pump minimum on time (0: one tick)", min=0.0, max=3600.0,
+                                     paper=(0.0,))
+    ballast_min_off_s: float = option(0.0, "valve/pump minimum off time (0: one tick)", min=0.0, max=3600.0,
+                                      paper=(0.0,))
+    tank_design: str = option("leaky", "C1 = g/(s + k) (eq. 15) or g/s (a tank that holds its water); P1 is "
+                              "designed to match", choices=("leaky", "integrating"), paper=("leaky",))
+    tank_min_kg: float = option(0.0, "the tank as the controller's model knows it: empty", section="actuators",
+                                min=0.0, max=100.0)
+    tank_max_kg: float = option(0.35, "... full", section="actuators", min=0.0, max=100.0)
+    tank_initial_kg: float = option(0.0, "... the water in it at start", section="actuators", min=0.0, max=100.0)
+    feedforward: str = option("none", "model: reference filter with T = M/beta and model feedforward; adaptive: "
+                              "M, beta identified online (controller/parts/reference.py)",
+                              choices=("none", "model", "adaptive"), paper=("none",))
+    model_mass_kg: float = option(66.0, "M = M_I + M_A of the feedforward model (prior if adaptive)",
+                                  min=1.0, max=1e4)
+    model_damping_n_s_m: float = option(15.8, "beta of the feedforward model (prior if adaptive)",
+                                        min=0.01, max=1e4)
+    ff_filter_s: float = option(1.0, "second time constant of the reference filter", min=0.01, max=1e3)
+    damping_n_s_m: float = option(0.0, "extra damping on the heave-rate error (0: none; "
+                                  "controller/parts/damping.py)", min=0.0, max=1e4, paper=(0.0,))
+    damping_schedule: str = option(
+        "fixed", "match (needs feedforward = adaptive): add the damping that gives the identified vehicle the "
+        "design model's M/beta, at least damping_n_s_m", choices=("fixed", "match"), paper=("fixed",),
+        needs=("feedforward", ("adaptive",)))
+    depth_filter: str = option(
+        "none", "model: the loop runs on depth filtered through the heave model and the force applied "
+        "(a Kalman filter that also estimates the unknown steady force; controller/parts/depth.py)",
+        choices=("none", "model"), paper=("none",))
+    depth_filter_force_walk_n: float = option(1e-4, "how fast the depth filter lets the unknown force wander, "
+                                              "N/sqrt(s)", min=1e-9, max=100.0)
+    depth_delay_s: float = option(
+        0.0, "the depth sensor's own delay, s (needs depth_filter = model): the filter runs that far behind and "
+        "predicts to now with the forces applied since; the identifier pairs each depth with the force of its "
+        "time", min=0.0, max=2.0, paper=(0.0,), needs=("depth_filter", ("model",)))
+    pi_schedule: str = option(
+        "fixed", "match (needs feedforward = adaptive): slow the PI to the identified vehicle's M/beta "
+        "(tau_pi x r, k_pi / r^2, r = (M/beta) / (model M/beta) in [1, 3]; controller/parts/pi_schedule.py)",
+        choices=("fixed", "match"), paper=("fixed",), needs=("feedforward", ("adaptive",)))
+    preview: str = option(
+        "none", "setpoint (needs feedforward = model or adaptive): drive the reference by the planned setpoint "
+        "(source = profile or paper) its own lag ahead; a live setpoint has no future and is used as is",
+        choices=("none", "setpoint"), paper=("none",), needs=("feedforward", ("model", "adaptive")))
     # ArduSub ALT_HOLD defaults (Sub 4.x, AC_PosControl); SI here, cm inside the law.
-    ardusub_pos_p: float = 3.0            # PSC_POSZ_P, 1/s
-    ardusub_accel_max_m_s2: float = 1.0   # PILOT_ACCEL_Z 100 cm/s^2
-    ardusub_speed_max_m_s: float = 5.0    # PILOT_SPEED_UP/DN 500 cm/s
-    ardusub_vel_p: float = 8.0            # PSC_VELZ_P, 1/s
-    ardusub_vel_i: float = 0.0            # PSC_VELZ_I
-    ardusub_vel_imax: float = 1000.0      # PSC_VELZ_IMAX, cm/s^2
-    ardusub_vel_filt_hz: float = 5.0      # PSC_VELZ_FLTE
-    ardusub_acc_p: float = 0.5            # PSC_ACCZ_P, throttle per 1000 cm/s^2
-    ardusub_acc_i: float = 0.1            # PSC_ACCZ_I
-    ardusub_acc_d: float = 0.0            # PSC_ACCZ_D
-    ardusub_acc_imax: float = 100.0       # PSC_ACCZ_IMAX (raised to hover*1000 = 500)
-    ardusub_acc_filt_hz: float = 20.0     # PSC_ACCZ_FLTE
-    ardusub_thr_filt_hz: float = 2.0      # POSCONTROL_THROTTLE_CUTOFF_FREQ_HZ
-    estimator_noise_m: float = 0.002      # depth sensor noise the Kalman filter assumes (Bar30)
-    estimator_jerk_m_s3: float = 0.5      # white-jerk intensity: sqrt of the PSD, m/s^3/sqrt(Hz)
+    ardusub_pos_p: float = option(3.0, "PSC_POSZ_P, 1/s", min=0.0, max=100.0)
+    ardusub_accel_max_m_s2: float = option(1.0, "PILOT_ACCEL_Z (100 cm/s^2)", min=0.0, max=100.0)
+    ardusub_speed_max_m_s: float = option(5.0, "PILOT_SPEED_UP/DN (500 cm/s)", min=0.01, max=100.0)
+    ardusub_vel_p: float = option(8.0, "PSC_VELZ_P", min=0.0, max=1000.0)
+    ardusub_vel_i: float = option(0.0, "PSC_VELZ_I", min=0.0, max=1000.0)
+    ardusub_vel_imax: float = option(1000.0, "PSC_VELZ_IMAX, cm/s^2", min=0.0, max=1e5)
+    ardusub_vel_filt_hz: float = option(5.0, "PSC_VELZ_FLTE (0: no filter)", min=0.0, max=1000.0)
+    ardusub_acc_p: float = option(0.5, "PSC_ACCZ_P", min=0.0, max=100.0)
+    ardusub_acc_i: float = option(0.1, "PSC_ACCZ_I", min=0.0, max=100.0)
+    ardusub_acc_d: float = option(0.0, "PSC_ACCZ_D", min=0.0, max=100.0)
+    ardusub_acc_imax: float = option(100.0, "PSC_ACCZ_IMAX (raised to 500 to overpower hover)", min=0.0, max=1e4)
+    ardusub_acc_filt_hz: float = option(20.0, "PSC_ACCZ_FLTE (0: no filter)", min=0.0, max=1000.0)
+    ardusub_thr_filt_hz: float = option(2.0, "throttle low-pass (POSCONTROL_THROTTLE_CUTOFF_FREQ_HZ)",
+                                        min=0.0, max=1000.0)
+    estimator_noise_m: float = option(0.002, "depth noise the heave-rate Kalman filter assumes", min=1e-6, max=10.0)
+    estimator_jerk_m_s3: float = option(0.5, "white-jerk intensity of the Kalman filter's model, "
+                                        "m/s^3/sqrt(Hz)", min=1e-6, max=1e3)
 
     @property
     def thruster_force_max_n(self) -> float:
@@ -226,13 +212,11 @@ class ControllerParams:
 
     @property
     def is_paper(self) -> bool:
-        """True when every option beyond the paper is at its default (the paper's controller)."""
-        return (self.law == "complementary" and self.allocation in ("complementary", "thrusters-only")
-                and self.pwm_quantiser == "nearest" and self.ballast_quantiser == "nearest"
-                and self.ballast_min_on_s == 0.0 and self.ballast_min_off_s == 0.0
-                and self.tank_design == "leaky" and self.feedforward == "none" and self.damping_n_s_m == 0.0
-                and self.damping_schedule == "fixed" and self.depth_filter == "none"
-                and self.pi_schedule == "fixed" and self.preview == "none" and self.depth_delay_s == 0.0)
+        """True when every option beyond the paper is at a paper value (the paper's controller)."""
+        for o in _SELECTING:
+            if getattr(self, o.name) not in o.paper:
+                return False
+        return True
 
     @property
     def effective_force_limit_n(self) -> float:
@@ -244,6 +228,12 @@ class ControllerParams:
 
     def with_(self, **changes) -> "ControllerParams":
         return replace(self, **changes)
+
+
+OPTIONS = declared(ControllerParams)          # every parameter, in field order
+OPTION = {o.name: o for o in OPTIONS}
+_SELECTING = tuple(o for o in OPTIONS if o.paper is not None)
+ALLOCATIONS = OPTION["allocation"].choices     # the MAVLink parameter CTL_ALLOC is an index into these
 
 
 @dataclass(frozen=True)
@@ -265,32 +255,18 @@ class ComplementaryError(ValueError):
 
 
 def check_options(p: ControllerParams) -> None:
-    """Refuse an unknown choice or an impossible value of the options beyond the paper."""
-    for name, allowed in (("allocation", ALLOCATIONS), ("law", LAWS), ("pwm_quantiser", PWM_QUANTISERS),
-                          ("ballast_quantiser", BALLAST_QUANTISERS), ("tank_design", TANK_DESIGNS),
-                          ("feedforward", FEEDFORWARDS), ("damping_schedule", DAMPING_SCHEDULES),
-                          ("depth_filter", DEPTH_FILTERS), ("pi_schedule", PI_SCHEDULES),
-                          ("preview", PREVIEWS)):
-        v = getattr(p, name)
-        if v not in allowed:
-            raise ValueError(f"{name} {v!r} is not one of {allowed}")
-    for name in ("pwm_sd_leak_s", "ballast_min_on_s", "ballast_min_off_s", "ff_filter_s", "damping_n_s_m"):
-        if not getattr(p, name) >= 0.0:
-            raise ValueError(f"{name} = {getattr(p, name)!r} must be >= 0")
-    if not 0.0 <= p.depth_delay_s <= 2.0:
-        raise ValueError(f"depth_delay_s = {p.depth_delay_s!r} must be in [0, 2] s")
-    if p.depth_delay_s > 0.0 and p.depth_filter != "model":
-        raise ValueError("depth_delay_s is compensated by the model filter: it needs depth_filter = 'model'")
-    if not p.depth_filter_force_walk_n > 0.0:
-        raise ValueError(f"depth_filter_force_walk_n = {p.depth_filter_force_walk_n!r} must be > 0")
-    if p.pi_schedule == "match" and p.feedforward != "adaptive":
-        raise ValueError("pi_schedule = 'match' schedules from the identified vehicle: it needs feedforward = 'adaptive'")
-    if p.preview == "setpoint" and p.feedforward not in ("model", "adaptive"):
-        raise ValueError("preview = 'setpoint' leads the feedforward's reference: it needs feedforward = "
-                         "'model' or 'adaptive'")
-    if p.damping_schedule == "match" and p.feedforward != "adaptive":
-        raise ValueError("damping_schedule = 'match' schedules from the identified vehicle: "
-                         "it needs feedforward = 'adaptive'")
+    """Refuse a value its declaration does not allow, or an option without the option it needs."""
+    for o in OPTIONS:
+        v = getattr(p, o.name)
+        why = o.problem(v)
+        if why is not None:
+            raise ValueError(f"{o.name} = {v!r} {why}")
+    for o in OPTIONS:
+        if o.needs is not None and getattr(p, o.name) != o.default:
+            other, allowed = o.needs
+            if getattr(p, other) not in allowed:
+                raise ValueError(f"{o.name} = {getattr(p, o.name)!r} needs {other} = "
+                                 + " or ".join(repr(a) for a in allowed))
     if not p.tank_min_kg <= p.tank_initial_kg <= p.tank_max_kg or not p.tank_min_kg < p.tank_max_kg:
         raise ValueError(f"tank limits: need tank_min_kg ({p.tank_min_kg}) <= tank_initial_kg "
                          f"({p.tank_initial_kg}) <= tank_max_kg ({p.tank_max_kg}), min < max")
@@ -383,7 +359,7 @@ def check_complementary(d: Design, w_rad_s=None, tol: float = 1e-9) -> float:
 # --- discretisation ---------------------------------------------------------
 
 @dataclass(frozen=True)
-class Section:
+class FilterSection:
     """First-order discrete section (b0 + b1 z^-1) / (1 + a1 z^-1)."""
 
     b0: float
@@ -395,7 +371,7 @@ class Section:
 class DiscreteFilter:
     """A cascade of first-order sections: well conditioned even with poles near z = 1."""
 
-    sections: tuple[Section, ...]
+    sections: tuple[FilterSection, ...]
 
     def freq(self, w_rad_s, fs_hz: float):
         import numpy as np
@@ -444,7 +420,7 @@ def discretise(tf: TF, fs_hz: float) -> DiscreteFilter:
     floats; one given only as polynomials is factored by scipy first.
     """
     if tf.is_zero:
-        return DiscreteFilter((Section(0.0, 0.0, 0.0),))
+        return DiscreteFilter((FilterSection(0.0, 0.0, 0.0),))
     if tf.zpk is not None:
         z, p, k = tf.zpk
     else:
@@ -453,14 +429,14 @@ def discretise(tf: TF, fs_hz: float) -> DiscreteFilter:
     zeros = sorted(zd)
     poles = sorted(pd)
     if len(poles) == 0:
-        return DiscreteFilter((Section(kd, 0.0, 0.0),))
+        return DiscreteFilter((FilterSection(kd, 0.0, 0.0),))
     sections = []
     gain = kd
     for i, pole in enumerate(poles):
         j = min(range(len(zeros)), key=lambda j: abs(zeros[j] - pole))
         zero = zeros.pop(j)
         b0 = gain if i == 0 else 1.0
-        sections.append(Section(b0, -zero * b0, -pole))
+        sections.append(FilterSection(b0, -zero * b0, -pole))
     return DiscreteFilter(tuple(sections))
 
 
@@ -485,9 +461,6 @@ class DiscreteDesign:
     complementary_residual: float = field(default=0.0)
 
 
-RATE_RANGE_HZ = (1.0, 1000.0)
-
-
 def make_discrete(params: ControllerParams, tol: float = 1e-9) -> DiscreteDesign:
     """Design, check the complementary condition, and discretise at params.rate_hz."""
     lo, hi = RATE_RANGE_HZ
@@ -503,6 +476,3 @@ def make_discrete(params: ControllerParams, tol: float = 1e-9) -> DiscreteDesign
         raise ValueError("B's direct feedthrough must be below 1 for the loop to be solvable")
     return DiscreteDesign(d, fs, A, B, discretise(d.P1, fs), discretise(d.P2, fs), res)
 
-
-def sections_of(seq: Sequence[Section]) -> list[list[float]]:
-    return [[s.b0, s.b1, s.a1] for s in seq]

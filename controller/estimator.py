@@ -1,8 +1,8 @@
 """Heave rate and acceleration from depth alone: a steady-state Kalman filter.
 
 There is no IMU in this project's vehicle model, only a depth sensor, so
-the ArduSub-style baseline (and the damping option of the augmented
-complementary controller) estimate w = z' and a = z'' with the standard
+the ArduSub-style baseline (and the damping option of the complementary
+controller, controller/parts/damping.py) estimate w = z' and a = z'' with the standard
 constant-acceleration ("white-jerk") Kalman filter:
 
     x = (z, w, a),  x' = A x + (0, 0, 1) j,  j white with intensity q = jerk^2,
@@ -138,6 +138,11 @@ class DepthKalman:
         self.z = self.w = self.a = 0.0
         self.started = False
         self.ticks_since_sample = 0
+
+    def take_over(self, other: "DepthKalman") -> None:
+        """Carry on from another filter's estimate (a retune)."""
+        self.z, self.w, self.a, self.started = other.z, other.w, other.a, other.started
+        self.ticks_since_sample = other.ticks_since_sample
 
     def gains(self, n: int) -> tuple[float, float, float]:
         """The gain for a sample that comes n ticks after the last."""

@@ -106,6 +106,17 @@ class HeaveIdentifier:
         self.started = False
         self.windows = 0
 
+    def take_over(self, old: "HeaveIdentifier") -> None:
+        """Keep what the old identifier learnt and measured (a retune); the next window starts afresh.
+
+        The least-squares estimate, its covariance, the count of windows used
+        and the measured sensor noise carry over, and the bias compensation is
+        done again with them.
+        """
+        self.theta, self.P, self.n_used, self.noise_var = old.theta, old.P, old.n_used, old.noise_var
+        self.z1, self.z2 = old.z1, old.z2
+        self._compensate()
+
     @property
     def mass_kg(self) -> float:
         return min(max(self.est[0], self.m_lo), self.m_hi)

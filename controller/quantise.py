@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import math
 
+_INF = math.inf
+
 
 def quantise_ballast(u1_kg_s: float, alpha1_kg_s: float) -> int:
     """Eq. (31): the nearest of alpha1 * {-1, 0, 1} (-1 eject, 0 stop, +1 inject)."""
@@ -31,10 +33,12 @@ def quantise_pwm(u2_n: float, alpha2_n: float, step_pct: int = 10, max_pct: int 
     n_max = max_pct // step_pct
     unit = alpha2_n * step_pct      # newtons per quantisation level
     mag = abs(u2_n)
-    if mag == math.inf:
+    if mag == _INF:
         lvl = n_max
     else:
-        lo = min(int(mag / unit), n_max)
+        lo = int(mag / unit)
+        if lo > n_max:
+            lo = n_max
         lvl = lo
         if lo < n_max and abs(mag - unit * (lo + 1)) < abs(mag - unit * lo):
             lvl = lo + 1

@@ -1,4 +1,5 @@
-"""The paper's three simulations (section 5), run offline: plant + controller, no I/O."""
+"""The paper's three simulations (section 5), run offline: plant + controller, no I/O; and the
+flight loop every offline run flies (``closed_loop``: these scenarios and the study's cells)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -45,29 +46,31 @@ class RunResult:
     controller: ControllerParams
 
 
-def run(scn: Scenario, vp: VehicleParams, cp: ControllerParams, substeps: int = 5,
-        duration_s: float | None = None) -> RunResult:
-    """Fly a scenario: at each tick read the depth, step the controller, hold the command."""
-    vp = vp.with_(net_buoyancy_kg=scn.net_buoyancy_kg)
-    cp = cp.with_(allocation=scn.allocation)
-    ctrl = make_controller(cp)                 # the paper's, or the options a config selects
-    plant = HeavePlant(vp, PlantState(depth_m=scn.initial_depth_m), substeps=substeps)
-    dt = 1.0 / cp.rate_hz
-    n = int(round((duration_s or scn.duration_s) * cp.rate_hz))
+def closed_loop(ctrl, plant: HeavePlant, setpoint: Callable[[float], float], n_ticks: int, dt_s: float,
+                sensor: Callable[[int, float], float] | None = None) -> dict[str, np.ndarray]:
+    """The flight loop: at each tick read the depth, step the controller, hold the command.
+
+    ``sensor(tick, true depth)`` is the depth the controller reads (default:
+    the true depth).  Returns the trace, one row per tick (TRACE_FIELDS),
+    with the true depth and the state before the tick's command is applied.
+    """
+    n, dt = n_ticks, dt_s
     rows = {k: [0.0] * n for k in TRACE_FIELDS}
     t_, zd_, z_, w_, m_ = rows["t_s"], rows["setpoint_m"], rows["depth_m"], rows["heave_m_s"], rows["tank_kg"]
     uc_, u1_, u2_, b_, p_, s_ = (rows["u_c_n"], rows["u1_kg_s"], rows["u2_n"], rows["ballast_cmd"],
                                  rows["pwm_cmd"], rows["saturated"])
     st = plant.state
-    sp = scn.setpoint
+    sp = setpoint
     step = ctrl.step
     advance = plant.advance
     for i in range(n):
         t = i * dt
         zd = sp(t)
+        z = st.depth_m
+        zm = z if sensor is None else sensor(i, z)
         lead = ctrl.preview_s                     # a planned profile: its future is known
-        out = step(zd, st.depth_m, sp(t + lead)) if lead else step(zd, st.depth_m)
-        t_[i], zd_[i], z_[i], w_[i], m_[i] = t, zd, st.depth_m, st.heave_m_s, st.tank_kg
+        out = step(zd, zm, sp(t + lead)) if lead else step(zd, zm)
+        t_[i], zd_[i], z_[i], w_[i], m_[i] = t, zd, z, st.heave_m_s, st.tank_kg
         uc_[i], u1_[i], u2_[i], b_[i], p_[i], s_[i] = (out.u_c_n, out.u1_kg_s, out.u2_n,
                                                         out.ballast_cmd, out.pwm_cmd, out.saturated)
         advance(dt, out.ballast_cmd, out.pwm_cmd)
@@ -75,6 +78,19 @@ def run(scn: Scenario, vp: VehicleParams, cp: ControllerParams, substeps: int = 
     trace["ballast_cmd"] = trace["ballast_cmd"].astype(int)
     trace["pwm_cmd"] = trace["pwm_cmd"].astype(int)
     trace["saturated"] = trace["saturated"].astype(bool)
+    return trace
+
+
+def run(scn: Scenario, vp: VehicleParams, cp: ControllerParams, substeps: int = 5,
+        duration_s: float | None = None) -> RunResult:
+    """Fly a scenario (closed_loop) with the vehicle and the controller given."""
+    vp = vp.with_(net_buoyancy_kg=scn.net_buoyancy_kg)
+    cp = cp.with_(allocation=scn.allocation)
+    ctrl = make_controller(cp)                 # the paper's, or the options a config selects
+    plant = HeavePlant(vp, PlantState(depth_m=scn.initial_depth_m), substeps=substeps)
+    dt = 1.0 / cp.rate_hz
+    n = int(round((duration_s or scn.duration_s) * cp.rate_hz))
+    trace = closed_loop(ctrl, plant, scn.setpoint, n, dt)
     return RunResult(scn.name, trace, figures(trace, dt, vp.alpha2_n), vp, cp)
 
 

@@ -20,7 +20,7 @@ from controller import ControlOutput, make_controller
 from controller.ardusub import ArduSubDepthController, lowpass_alpha, sqrt_controller
 from controller.design import ControllerParams
 from controller.estimator import DepthKalman, kalman_gains
-from sim.compare import Cell, simulate
+from sim.study_grid import Cell, simulate
 from sim.plant import HeavePlant, PlantState, VehicleParams
 
 ASUB = ControllerParams(law="ardusub")

@@ -1,4 +1,4 @@
-"""The options beyond the paper (controller/beyond.py, quantise_memory.py, identify.py) and the study.
+"""The options beyond the paper (controller/composed.py, controller/parts/, identify.py) and the study.
 
 Each option's defining property, then a regression on the study's
 headline figures with bounds argued from the physics (not fitted to one
@@ -14,13 +14,14 @@ import pytest
 
 from bridge.config import ACTUATORS, CONTROLLER, ConfigError, check_design, validate
 from controller import make_controller
-from controller.beyond import AugmentedController
+from controller.composed import ComposedController
 from controller.complementary import ComplementaryController
 from controller.design import (ControllerParams, check_complementary, complementary_residual, design,
                                make_discrete, split_weights)
 from controller.identify import HeaveIdentifier
-from controller.quantise_memory import BallastQuantiser, SigmaDeltaPWM
-from sim.compare import CONTROLLERS, Cell, controller_params, make_grid, run_grid, simulate
+from controller.parts.quantisers import BallastQuantiser, SigmaDeltaPWM
+from controller.presets import PRESETS as CONTROLLERS, preset_params as controller_params
+from sim.study_grid import Cell, make_grid, run_grid, simulate
 from sim.plant import HeavePlant, PlantState, VehicleParams
 
 TABLE1 = ControllerParams()
@@ -38,7 +39,7 @@ def _errors(n, scale=1.0, seed=7):
 def test_the_factory_gives_the_papers_controller_by_default():
     assert type(make_controller()) is ComplementaryController
     assert type(make_controller(TABLE1.with_(allocation="thrusters-only"))) is ComplementaryController
-    assert type(make_controller(TABLE1.with_(allocation="applied"))) is AugmentedController
+    assert type(make_controller(TABLE1.with_(allocation="applied"))) is ComposedController
     assert TABLE1.is_paper and not TABLE1.with_(pwm_quantiser="sigma-delta").is_paper
 
 
@@ -53,10 +54,10 @@ def test_the_papers_class_refuses_options_it_would_ignore():
 
 
 @pytest.mark.parametrize("allocation", ["complementary", "thrusters-only"])
-def test_the_augmented_class_with_no_option_is_the_paper_bit_for_bit(allocation):
+def test_the_composed_class_with_no_option_is_the_paper_bit_for_bit(allocation):
     """Same arithmetic in the same order: the options are additions, not a rewrite of the paper's path."""
     p = TABLE1.with_(allocation=allocation)
-    a, b = ComplementaryController(p), AugmentedController(p)
+    a, b = ComplementaryController(p), ComposedController(p)
     for e in _errors(3000, 3.0):
         assert a.step(e, 0.0) == b.step(e, 0.0)
 
@@ -83,7 +84,7 @@ def test_config_defaults_are_the_paper_and_bad_options_are_refused_with_the_plac
     p = check_design(cfg, "f.toml")
     assert (p.allocation, p.feedforward, p.tank_design, p.tau_f_s, p.ballast_min_on_s) == \
         ("applied", "adaptive", "integrating", 2.0, 2.0)
-    assert type(make_controller(p)) is AugmentedController
+    assert type(make_controller(p)) is ComposedController
 
 
 # --- (a) the applied allocation ------------------------------------------------------------

@@ -14,7 +14,7 @@ from scipy import signal
 from controller import make_controller
 from controller.design import ControllerParams
 from controller.estimator import ModelKalman
-from sim.compare import Cell, simulate
+from sim.study_grid import Cell, simulate
 from sim.plant import HeavePlant, PlantState, VehicleParams
 
 TABLE1 = ControllerParams()
@@ -110,9 +110,11 @@ def test_option_is_checked_and_retune_keeps_what_the_filter_knows():
     c = make_controller(p)
     for i in range(200):
         c.step(5.0, 5.0 + 0.001 * (i % 3))
-    before = (c._mkf.z, c._mkf.w, c._mkf.d, c._mkf.p22)
+    kf = c.parts.depth.filter
+    before = (kf.z, kf.w, kf.d, kf.p22)
     c.retune(p.with_(k_pi=0.2))
-    assert (c._mkf.z, c._mkf.w, c._mkf.d, c._mkf.p22) == before
+    kf = c.parts.depth.filter                 # the retuned controller's own filter
+    assert (kf.z, kf.w, kf.d, kf.p22) == before
     # the output's error stays the raw z_d - z, not the filtered one
     assert c.step(5.0, 5.5).error_m == pytest.approx(-0.5)
 
@@ -202,7 +204,7 @@ def test_ahead_is_the_predict_step_repeated_on_a_copy():
 def _climb_with_delay(delay_told_s, true_delay_s=0.2, seconds=200.0):
     """The default vehicle climbing at 0.04 m/s under the `preview` keys, its depth sensor
     true_delay_s late (no noise): per tick, the true depth and the depth the loop ran on."""
-    from sim.compare import CONTROLLERS, controller_keys
+    from controller.presets import PRESETS as CONTROLLERS, preset_keys as controller_keys
     keys = controller_keys("preview", "integrating", delay_told_s)
     ctrl = make_controller(TABLE1.with_(**keys))
     plant = HeavePlant(VehicleParams(), PlantState(depth_m=5.0))
@@ -214,7 +216,7 @@ def _climb_with_delay(delay_told_s, true_delay_s=0.2, seconds=200.0):
         past[i % (lag + 1)] = plant.state.depth_m
         zm = past[(i + 1) % (lag + 1)] if i >= lag else 5.0
         t = i * 0.1
-        r_before = ctrl._r2
+        r_before = ctrl.parts.reference.r2
         out = ctrl.step(prof(t), zm, prof(t + ctrl.preview_s))
         true_z.append(plant.state.depth_m)
         loop_z.append(r_before - ctrl._last_e)              # the loop's depth: the PI's e = r - z

@@ -297,7 +297,7 @@ def test_an_option_is_refused_without_what_it_needs_or_with_a_bad_value_and_is_n
     assert not ok.is_paper
     ctrl = make_controller(ok)
     if key == "depth_delay_s":
-        assert ctrl._lag == 2                                                  # 0.2 s at 10 Hz
+        assert ctrl.parts.depth.lag_ticks == 2                                                  # 0.2 s at 10 Hz
 
 
 # --- the closed forms against scipy ---------------------------------------------------------
@@ -328,7 +328,7 @@ def _rel(a, b) -> float:
 
 
 def _design_tfs(p):
-    """The design's TFs, and the ballast share C1 P1 that controller/beyond.py discretises."""
+    """The design's TFs, and the ballast share C1 P1 that controller/parts/allocation.py discretises."""
     d = design(p)
     lp = TF.from_zpk((-0.5 / p.tau_f_s,), (-1.0 / p.tau_f_s, -1.0 / p.tau_f_s), 2.0 / p.tau_f_s)
     return {"C1": d.C1, "C2": d.C2, "P1": d.P1, "P2": d.P2, "PI": d.PI, "A": d.A, "B": d.B, "C1P1": lp}
@@ -486,3 +486,43 @@ def test_kalman_gains_solve_the_riccati_equation_over_the_config_ranges(rate, no
     k_again = (P @ H.T / (H @ P @ H.T + R))[:, 0]
     assert np.allclose(k_again, k, rtol=1e-8, atol=0)
     assert np.all(np.abs(np.linalg.eigvals(F - K @ H @ F)) < 1.0)
+
+
+# --- one declaration per option -------------------------------------------------------------
+
+def test_every_parameter_is_one_config_key_made_from_its_declaration():
+    """[controller] and [actuators] hold exactly the ControllerParams fields, each Key as declared,
+    and a checked config maps back to the same ControllerParams."""
+    import dataclasses
+
+    from bridge.config import ACTUATORS, CONTROLLER, controller_params, validate
+    from controller.design import OPTIONS
+    keys = {k.name: (sec.name, k) for sec in (CONTROLLER, ACTUATORS) for k in sec.keys}
+    assert sorted(keys) == sorted(f.name for f in dataclasses.fields(ControllerParams))
+    for o in OPTIONS:
+        section, k = keys[o.name]
+        assert (section, k.type, k.default, k.min, k.max, k.choices, k.doc, k.nullable) == \
+            (o.section, o.type, o.default, o.min, o.max, o.choices, o.doc, o.nullable)
+        assert o.doc
+    given = {"controller": {"feedforward": "adaptive", "k_pi": 0.2}, "actuators": {"tank_initial_kg": 0.1}}
+    cfg = validate(given, (CONTROLLER, ACTUATORS), "f.toml")
+    assert controller_params(cfg) == TABLE1.with_(feedforward="adaptive", k_pi=0.2, tank_initial_kg=0.1)
+
+
+def test_is_paper_and_the_checks_follow_the_declarations():
+    """Each option with paper values leaves the paper's controller for any other allowed value, and
+    each declared range and choice is enforced by the parameters' own check."""
+    from controller.design import OPTIONS, check_options
+    for o in OPTIONS:
+        if o.paper is None:
+            continue
+        assert getattr(TABLE1, o.name) in o.paper
+        others = [c for c in (o.choices or (o.max,)) if c not in o.paper]
+        assert others, o.name
+        assert not TABLE1.with_(**{o.name: others[0]}).is_paper, o.name
+        if o.choices:
+            with pytest.raises(ValueError, match=o.name):
+                check_options(TABLE1.with_(**{o.name: "no-such-choice"}))
+        if o.max is not None:
+            with pytest.raises(ValueError, match=f"{o.name} = .* is outside"):
+                check_options(TABLE1.with_(**{o.name: o.max * 2 + 1}))

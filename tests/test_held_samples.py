@@ -15,7 +15,8 @@ import pytest
 
 from controller import make_controller
 from controller.estimator import DepthKalman, kalman_gains
-from sim.compare import Cell, controller_params
+from controller.presets import preset_params as controller_params
+from sim.study_grid import Cell
 from sim.plant import HeavePlant, PlantState
 
 

@@ -4,9 +4,10 @@ from __future__ import annotations
 import pytest
 
 from controller import make_controller
-from controller.beyond import PI_SLOW_MAX
+from controller.parts.pi_schedule import PI_SLOW_MAX
 from controller.design import ControllerParams, design, discretise
-from sim.compare import Cell, controller_params, simulate
+from controller.presets import preset_params as controller_params
+from sim.study_grid import Cell, simulate
 from sim.plant import HeavePlant, PlantState
 
 TABLE1 = ControllerParams()
@@ -51,12 +52,13 @@ def test_rescheduling_is_bumpless():
         ctrl.step(5.0, 4.9 + 0.001 * i)
     e = ctrl._last_e
     before = ctrl._a_b0 * e + ctrl._sa
-    ctrl._schedule_pi(66.0, 5.0)                    # as if the identifier had just found beta = 5
-    assert ctrl._pi_tau > 2.9 * TABLE1.tau_pi_s
+    schedule = ctrl.parts.pi_schedule
+    ctrl.redesign_pi(*schedule.follow(66.0, 5.0))   # as if the identifier had just found beta = 5
+    assert schedule.tau_s > 2.9 * TABLE1.tau_pi_s
     assert ctrl._a_b0 * e + ctrl._sa == pytest.approx(before, rel=1e-12, abs=1e-15)
-    k, tau = ctrl._pi_k, ctrl._pi_tau
-    ctrl._schedule_pi(66.0, 5.0 * 1.02)             # a 2 % change: inside the 5 % band, no re-design
-    assert (ctrl._pi_k, ctrl._pi_tau) == (k, tau)
+    k, tau = schedule.k, schedule.tau_s
+    assert schedule.follow(66.0, 5.0 * 1.02) is None  # a 2 % change: inside the 5 % band, no re-design
+    assert (schedule.k, schedule.tau_s) == (k, tau)
 
 
 @pytest.mark.parametrize("cell", [Cell("trim", 50.0, 5.0, "leaky", 0.005, -0.005),

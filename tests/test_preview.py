@@ -11,12 +11,13 @@ from scipy.signal import cont2discrete
 from bridge.daemon_config import DaemonConfig
 from bridge.setpoint import Setpoint
 from controller import make_controller
-from controller.beyond import PREVIEW_T1_MAX_S
+from controller.parts.preview import PREVIEW_T1_MAX_S
 from controller.design import ControllerParams
 from controller.identify import HeaveIdentifier
 from controller.profiles import paper_profile
-from sim.compare import (CONTROLLERS, RECOMMENDED, Cell, goal_checks, make_grid, paper_stability,
-                         run_grid)
+from controller.presets import PRESETS as CONTROLLERS, RECOMMENDED
+from sim.study_goal import goal_checks, paper_stability
+from sim.study_grid import Cell, make_grid, run_grid
 from sim.plant import HeavePlant, PlantState, VehicleParams
 from sim.sitl import write_config
 
@@ -50,7 +51,7 @@ def _ride_feedforward(params, profile, seconds, lead=True):
         ahead = profile(t + ctrl.preview_s) if lead and ctrl.preview_s else None
         ctrl.step(profile(t), zk, ahead)
         st = ctrl.state()
-        ref.append(ctrl._r2)
+        ref.append(ctrl.parts.reference.r2)
         ff.append(st["feedforward_n"])
         z.append(zk)
         plant.step(st["feedforward_n"])
@@ -127,7 +128,7 @@ def test_adaptive_preview_lag_is_the_identified_time_constant_floored_at_the_mod
             t = i * 0.1
             out = ctrl.step(paper_profile(t), plant.state.depth_m, paper_profile(t + ctrl.preview_s))
             plant.advance(0.1, out.ballast_cmd, out.pwm_cmd)
-        t1 = 1.0 / ctrl._rf[6]
+        t1 = 1.0 / ctrl.parts.reference.inv_t1_1_s
         assert lo - 1e-9 <= t1 <= hi + 1e-9, (preview, t1)
         if preview == "setpoint":
             assert ctrl.preview_s == pytest.approx(t1 + 0.5 + 0.05)
@@ -226,7 +227,7 @@ def test_the_readme_gives_the_recommended_set_as_config():
     from pathlib import Path
 
     from bridge.config import ACTUATORS, CONTROLLER, controller_params as cfg_params, validate
-    from sim.compare import controller_keys
+    from controller.presets import preset_keys as controller_keys
 
     text = (Path(__file__).resolve().parent.parent / "README.md").read_text()
     block = text.split(f"For a vehicle of your own, `{RECOMMENDED}`")[1].split("```toml\n")[1].split("```")[0]
@@ -252,14 +253,14 @@ def test_a_retune_keeps_what_the_identifier_learnt_and_measured():
                         paper_profile(t + ctrl.preview_s))
         plant.advance(0.1, out.ballast_cmd, out.pwm_cmd)
     before = ctrl.state()
-    noise = ctrl._idf.noise_var
+    noise = ctrl.parts.identifier.noise_var
     assert math.sqrt(noise) == pytest.approx(0.002, rel=0.2)
     assert before["model_mass_kg"] != pytest.approx(66.0, rel=0.05)        # it did learn something
     ctrl.retune(p.with_(k_pi=p.k_pi * 1.1))
     after = ctrl.state()
-    assert ctrl._idf.noise_var == noise
+    assert ctrl.parts.identifier.noise_var == noise
     # (re-compensated with the noise as measured now, not at the last window: within 0.1 %; the
     # plain least-squares mass, what a retune that forgot the noise would report, is further off)
     assert after["model_mass_kg"] == pytest.approx(before["model_mass_kg"], rel=1e-3)
     assert after["model_damping_n_s_m"] == pytest.approx(before["model_damping_n_s_m"], rel=1e-3)
-    assert abs(ctrl._idf.theta[0] - before["model_mass_kg"]) > 0.01 * before["model_mass_kg"]
+    assert abs(ctrl.parts.identifier.theta[0] - before["model_mass_kg"]) > 0.01 * before["model_mass_kg"]

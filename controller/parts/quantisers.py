@@ -1,9 +1,17 @@
-"""Quantisers with memory: error feedback (sigma-delta) for the thrusters, a dwell-limited ballast.
+"""The actuator quantisers of the options: the thrusters' (nearest or sigma-delta) and the ballast's.
 
 The paper's quantisers (eqs. 31-32, controller/quantise.py) are memoryless:
 a thrust demand under half a PWM step (1.7 N) is rounded to nothing, for
-ever, and a ballast flow demand under alpha1/2 likewise.  These keep what
-they did not deliver and deliver it later.
+ever, and a ballast flow demand under alpha1/2 likewise.  The sigma-delta
+ones keep what they did not deliver and deliver it later.
+
+Both PWM quantisers have ``step(u2_n) -> pwm``, ``reset()``, ``e`` (the
+thrust owed, N: always 0 for the memoryless one) and ``take_over(old)``,
+which carries what an old quantiser remembered into a retuned one; the
+ballast quantiser has ``take_over`` too.
+
+NearestPWM
+    Eq. (32) as a part, for ``pwm_quantiser = "nearest"``.
 
 SigmaDeltaPWM
     First-order error feedback:  v = u + e;  pwm = Q(v);  e <- lam (v - alpha2 pwm).
@@ -44,10 +52,32 @@ from __future__ import annotations
 
 import math
 
-from .quantise import quantise_ballast, quantise_pwm
+from ..quantise import quantise_ballast, quantise_pwm
+
+
+class NearestPWM:
+    """Eq. (32): the nearest PWM level, no memory."""
+
+    e = 0.0                                # nothing is owed
+
+    def __init__(self, alpha2_n: float, step_pct: int = 10, max_pct: int = 100):
+        self.alpha2 = alpha2_n
+        self.step_pct = step_pct
+        self.max_pct = max_pct
+
+    def reset(self) -> None:
+        pass
+
+    def take_over(self, old) -> None:
+        pass
+
+    def step(self, u2_n: float) -> int:
+        return quantise_pwm(u2_n, self.alpha2, self.step_pct, self.max_pct)
 
 
 class SigmaDeltaPWM:
+    """First-order error feedback on the PWM command (``pwm_quantiser = "sigma-delta"``)."""
+
     def __init__(self, alpha2_n: float, step_pct: int = 10, max_pct: int = 100, leak_s: float = 0.0,
                  rate_hz: float = 10.0):
         self.alpha2 = alpha2_n
@@ -59,6 +89,10 @@ class SigmaDeltaPWM:
 
     def reset(self) -> None:
         self.e = 0.0
+
+    def take_over(self, old) -> None:
+        """Keep what the old quantiser owed, within this one's half step."""
+        self.e = max(-self.half_step_n, min(self.half_step_n, old.e))
 
     def step(self, u2_n: float) -> int:
         v = u2_n + self.e
@@ -74,6 +108,8 @@ class SigmaDeltaPWM:
 
 
 class BallastQuantiser:
+    """The valve/pump command through the tank model, with dwell times (see the module's doc)."""
+
     def __init__(self, alpha1_kg_s: float, rate_hz: float, mode: str = "nearest", min_on_s: float = 0.0,
                  min_off_s: float = 0.0, k_model_1_s: float = 8e-3, tank_min_kg: float = 0.0,
                  tank_max_kg: float = 0.35, tank_initial_kg: float = 0.0, g_m_s2: float = 9.81):
@@ -105,6 +141,12 @@ class BallastQuantiser:
         self.cmd = 0
         self.age = self.n_off       # at rest long enough: free to act on the first tick
         self.force_n = self.g * m0
+
+    def take_over(self, old: "BallastQuantiser") -> None:
+        """Keep what the old quantiser knew of the tank (within this one's limits) and its command."""
+        self.m = min(max(old.m, self.lo), self.hi)
+        self.md = min(max(old.md, self.lo), self.hi)
+        self.cmd, self.age, self.force_n = old.cmd, old.age, old.force_n
 
     def step(self, u1_kg_s: float, target_kg: float = 0.0) -> int:
         """u1: the flow demand (mode "nearest"); target_kg: the water wanted (mode "sigma-delta")."""
