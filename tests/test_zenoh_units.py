@@ -17,7 +17,13 @@ from controller.complementary import ControlOutput
 from sim import sitl
 from tests.test_zenoh_helpers import CONFIG, ZENOH_TOML, daemon_config
 
-README_FIELDS = set(TELEMETRY_FIELDS)
+SHORE_DOC = Path(__file__).resolve().parent.parent / "docs" / "shore.md"
+
+
+def doc_section(heading: str) -> str:
+    """The text of docs/shore.md under '## <heading>', up to the next heading of that level."""
+    text = SHORE_DOC.read_text(encoding="utf-8")
+    return text.split(f"\n## {heading}\n", 1)[1].split("\n## ", 1)[0]
 
 
 # --- shipped files ---------------------------------------------------------------------------
@@ -198,10 +204,20 @@ def test_telemetry_record_has_the_documented_fields_and_is_strict_json():
     assert r["failsafe"] == "surface" and not r["in_control"] and r["error_m"] is None
 
 
-def test_readme_table_lists_every_field():
-    """The field tables given for the README (in this file's sibling doc) cover the records exactly."""
-    assert set(TELEMETRY_FIELDS) == README_FIELDS
-    assert set(EVENT_FIELDS) >= {"event", "severity", "text", "seq", "schema"}
+def test_telemetry_never_shows_minus_zero():
+    """A controller output of exactly zero can come out as -0.0 (0 x a negative gain); shore reads 0.0."""
+    out = ControlOutput(-0.0, -0.0, -0.0, -0.0, 0, 0, False)
+    r = telemetry_record("auv1", 1, TickRecord(-0.0, 5.0, 5.0, out, 0, 0, None, -0.0, -0.0), 1e9)
+    assert "-0.0" not in json.dumps(r)
+
+
+def test_the_shore_doc_lists_every_record_field():
+    """docs/shore.md's telemetry table has one row per field the daemon publishes, in the record's
+    order, and its event record paragraph names every event field."""
+    rows = re.findall(r"^\| `(\w+)` \|", doc_section("Telemetry record"), re.M)
+    assert tuple(rows) == TELEMETRY_FIELDS
+    named = set(re.findall(r"`(\w+)`", doc_section("Event record")))
+    assert set(EVENT_FIELDS) <= named, set(EVENT_FIELDS) - named
 
 
 # --- the loop thread's cost ------------------------------------------------------------------------
