@@ -59,6 +59,7 @@ RATE_HZ = 10.0
 
 # --- /proc: bench/procfs.py ------------------------------------------------------------
 from bench.procfs import cpu_s, pss_kb, rss_kb, thread_cpu_s  # noqa: E402
+from bench.procfs import listening as _listening  # noqa: E402
 
 
 def machine_mem_used_mb() -> float:
@@ -82,21 +83,6 @@ def machine_cpu() -> tuple[int, int]:
 def loadavg() -> list[float]:
     with open("/proc/loadavg") as f:
         return [float(x) for x in f.read().split()[:3]]
-
-
-def _listening(proto: str, port: int) -> bool:
-    """A socket bound to 127.0.0.1:port (tcp: in LISTEN), from /proc/net (no packet sent)."""
-    want = f"0100007F:{port:04X}"
-    try:
-        with open(f"/proc/net/{proto}") as f:
-            next(f)
-            for line in f:
-                p = line.split()
-                if p[1] == want and (proto != "tcp" or p[3] == "0A"):
-                    return True
-    except OSError:
-        pass
-    return False
 
 
 class Ports:

@@ -78,7 +78,27 @@ def rss_kb(pid: int) -> int | None:
     return _kb_field(f"/proc/{pid}/status", "VmRSS:")
 
 
+def hwm_kb(pid: int) -> int | None:
+    """Peak resident set size over the process's life so far (VmHWM), kB."""
+    return _kb_field(f"/proc/{pid}/status", "VmHWM:")
+
+
 def pss_kb(pid: int) -> int | None:
     """Proportional set size: RSS with each shared page (the interpreter, numpy's and scipy's
     libraries) divided among the processes sharing it, from /proc/PID/smaps_rollup."""
     return _kb_field(f"/proc/{pid}/smaps_rollup", "Pss:")
+
+
+def listening(proto: str, port: int) -> bool:
+    """A socket bound to 127.0.0.1:port (tcp: in LISTEN), from /proc/net (no packet sent)."""
+    want = f"0100007F:{port:04X}"
+    try:
+        with open(f"/proc/net/{proto}") as f:
+            next(f)
+            for line in f:
+                p = line.split()
+                if p[1] == want and (proto != "tcp" or p[3] == "0A"):
+                    return True
+    except OSError:
+        pass
+    return False

@@ -14,6 +14,7 @@ import math
 import os
 import socket
 import struct
+import sys
 import time
 
 try:
@@ -21,12 +22,40 @@ try:
 except ImportError:          # not on Windows: no kernel receive stamps there
     fcntl = None
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil  # noqa: E402
-
 DIALECT = "ardupilotmega"       # common.xml plus ArduPilot's messages; one dialect for both ends
-mavutil.set_dialect(DIALECT)
-mavlink = mavutil.mavlink
+# Named before pymavlink loads: at import, mavutil loads the dialect named in $MAVLINK_DIALECT,
+# and when that is unset its "all" dialect, a second module the size of ardupilotmega.
+os.environ.setdefault("MAVLINK20", "1")
+os.environ.setdefault("MAVLINK_DIALECT", DIALECT)
+# Everything needed to encode and decode: no connection without mavutil (below), but a daemon
+# with no MAVLink link (depth and commands on CAN) never imports it.
+from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
+
+# Two imports of mavutil's that nothing here uses, each in a try/except of pymavlink's own so
+# that it works without them: the MAVLink 1 "all" dialect (there for pyinstaller) and, through
+# mavextra, pymavlink.quaternion, which imports numpy (for log-analysis expressions).  A name
+# mapped to None in sys.modules fails to import (ModuleNotFoundError), so mavutil skips both;
+# the entries are removed afterwards, and whoever wants those modules can still import them.
+_MAVUTIL_SKIPS = ("pymavlink.dialects.v10.all", "pymavlink.quaternion")
+_mavutil = None
+
+
+def load_mavutil():
+    """pymavlink.mavutil with the dialect set, imported on first use (a connection)."""
+    global _mavutil
+    if _mavutil is None:
+        skipped = [m for m in _MAVUTIL_SKIPS if m not in sys.modules]
+        for m in skipped:
+            sys.modules[m] = None
+        try:
+            from pymavlink import mavutil as mu
+        finally:
+            for m in skipped:
+                if sys.modules.get(m, 0) is None:
+                    del sys.modules[m]
+        mu.set_dialect(DIALECT)
+        _mavutil = mu
+    return _mavutil
 
 PWM_NEUTRAL_US = 1500
 PWM_US_PER_PCT = 4              # 1500 +- 400 us for +-100 %
@@ -153,9 +182,9 @@ def connect(endpoint: str, source_system: int, source_component: int):
     """A pymavlink connection (MAVLink 2, ardupilotmega dialect), checked first."""
     check_endpoint(endpoint)
     try:
-        conn = mavutil.mavlink_connection(endpoint, source_system=source_system,
-                                          source_component=source_component,
-                                          dialect=DIALECT, autoreconnect=True)
+        conn = load_mavutil().mavlink_connection(endpoint, source_system=source_system,
+                                                 source_component=source_component,
+                                                 dialect=DIALECT, autoreconnect=True)
     except OSError as e:
         raise EndpointError(f"endpoint {endpoint!r}: {e.strerror or e}") from None
     conn.mav.robust_parsing = True
@@ -224,7 +253,7 @@ def _msg_name(msg_id: int) -> str:
 
 
 def is_datagram(conn) -> bool:
-    return isinstance(conn, mavutil.mavudp)
+    return isinstance(conn, load_mavutil().mavudp)
 
 
 def frame_msgid(data: bytes) -> int | None:

@@ -1,11 +1,14 @@
-"""What the daemon loads: no scipy or matplotlib on its path, CAN and Zenoh libraries only when configured.
+"""What the daemon loads: no scipy, matplotlib or numpy on its path, CAN and Zenoh libraries only when configured.
 
 The daemon's start-up time and memory are mostly its imports (scipy.signal
-alone is about 100 MB resident), so this checks behaviour, not timing:
-in a fresh interpreter, import bridge.cli and bridge.daemon, load each
-shipped daemon config, build and step its controller, and look at
-sys.modules.  scipy and matplotlib must never be there; cantools and can
-only for a config that uses CAN, zenoh only for one that enables Zenoh.
+alone is about 100 MB resident), so this checks behaviour, not timing
+(make bench's "startup" section times it): in a fresh interpreter, import
+bridge.cli and bridge.daemon, load each shipped daemon config, build and
+step its controller, and look at sys.modules.  scipy, matplotlib and numpy
+must never be there; cantools and can only for a config that uses CAN,
+zenoh only for one that enables Zenoh.  A MAVLink connection loads
+pymavlink's mavutil with one dialect, ardupilotmega, and without numpy
+(which mavutil's log-analysis helpers would pull in).
 """
 from __future__ import annotations
 
@@ -22,6 +25,7 @@ from bridge.daemon_config import SCHEMA
 ROOT = Path(__file__).resolve().parent.parent
 DAEMON_SECTIONS = {s.name for s in SCHEMA}
 NEVER = ("scipy", "matplotlib")
+NEVER_ON_THE_DAEMON_PATH = NEVER + ("numpy",)
 
 
 def _daemon_configs() -> list[Path]:
@@ -94,7 +98,7 @@ def test_the_daemon_path_loads_no_scipy_and_no_unused_bus_library(cfg):
     r = _probe(_PROBE, str(cfg))
     mods = set(r["modules"])
     assert "bridge" in mods and "controller" in mods          # the probe did import the daemon
-    for m in NEVER:
+    for m in NEVER_ON_THE_DAEMON_PATH:
         assert m not in mods, f"{cfg.name}: {m} imported on the daemon's path"
     if not r["can"]:
         assert "cantools" not in mods and "can" not in mods, f"{cfg.name} uses no CAN but loaded its library"
@@ -106,3 +110,48 @@ def test_no_controller_option_loads_scipy():
     mods = set(_probe(_PROBE_OPTIONS)["modules"])
     for m in NEVER + ("cantools", "can", "zenoh"):
         assert m not in mods, f"{m} imported by building a controller"
+
+
+# A connection as the daemon opens one (udpout needs no peer), then what it loaded; the two
+# modules mavutil is kept from importing must still import for whoever asks.
+_PROBE_CONNECT = """
+import json, socket, sys
+import bridge.daemon
+from bridge import mavlink_link
+before = "pymavlink.mavutil" in sys.modules
+s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+s.bind(("127.0.0.1", 0))
+conn = mavlink_link.connect(f"udpout:127.0.0.1:{s.getsockname()[1]}", 255, 191)
+conn.mav.heartbeat_send(18, 8, 0, 0, 4)
+frame = s.recv(300)
+mu = sys.modules["pymavlink.mavutil"]
+out = {"mavutil_before_connect": before, "is_datagram": mavlink_link.is_datagram(conn),
+       "numpy": "numpy" in sys.modules,
+       "dialects": sorted(m for m in sys.modules if m.startswith("pymavlink.dialects.v")),
+       "same_dialect": mu.mavlink is mavlink_link.mavlink, "mavlink2": frame[0] == 0xFD}
+conn.close()
+import pymavlink.quaternion
+from pymavlink.dialects.v10 import all as v10_all
+out["skipped_still_importable"] = hasattr(pymavlink.quaternion, "Quaternion") and hasattr(v10_all, "MAVLink")
+print(json.dumps(out))
+"""
+
+
+@pytest.mark.parametrize("user_dialect", [None, "common"])
+def test_a_mavlink_connection_loads_one_dialect_and_no_numpy(user_dialect, monkeypatch):
+    for var in ("MAVLINK_DIALECT", "MAVLINK20"):
+        monkeypatch.delenv(var, raising=False)
+    if user_dialect:
+        monkeypatch.setenv("MAVLINK_DIALECT", user_dialect)
+    r = _probe(_PROBE_CONNECT)
+    assert r["mavutil_before_connect"] is False          # importing the daemon does not load mavutil
+    assert r["is_datagram"] and r["mavlink2"] and r["same_dialect"]
+    assert r["numpy"] is False
+    assert "pymavlink.dialects.v20.ardupilotmega" in r["dialects"]
+    assert "pymavlink.dialects.v10.all" not in r["dialects"] and "pymavlink.dialects.v20.all" not in r["dialects"]
+    # the dialect packages (v10's holds nothing) and the one dialect module; a user's own choice
+    # of dialect is loaded by mavutil at import, but the connection uses ardupilotmega (same_dialect)
+    assert set(r["dialects"]) == {"pymavlink.dialects.v10", "pymavlink.dialects.v20",
+                                  "pymavlink.dialects.v20.ardupilotmega"} | \
+        ({f"pymavlink.dialects.v20.{user_dialect}"} if user_dialect else set())
+    assert r["skipped_still_importable"]
