@@ -8,8 +8,9 @@ loop (ALT_HOLD, SURFACE).  It is driven by decoded MAVLink messages
 (``on_depth``); each returns the messages the autopilot sends in answer
 (COMMAND_ACK, STATUSTEXT, PARAM_VALUE, MESSAGE_INTERVAL, an early HEARTBEAT on
 a mode change), as pymavlink message objects, for the caller to put on the link.
-``build`` makes a stream message from the state at a given time.  sim/vehicle.py
-wires it to the link and to the heave plant; the facts both ends share are in
+``build`` makes a stream message from the state at a given time.  The parameter
+table it boots with is sim/autopilot_params.py's.  sim/vehicle.py wires it to the
+link and to the heave plant; the facts both ends share are in
 bridge/autopilot_protocol.py.
 
 What is modelled, each fact from ArduPilot's source (file: function):
@@ -87,6 +88,9 @@ from typing import Any
 from bridge import autopilot_protocol as ap
 from bridge.mavlink_link import depth_to_pressure_hpa, mavlink
 
+from .autopilot_params import INT16, sub_params
+from .autopilot_params import to_type as _to_type
+
 log = logging.getLogger("depth-sim.autopilot")
 
 M = mavlink
@@ -113,8 +117,6 @@ HEARTBEAT_INTERVAL_S = 1.0
 SEV = {M.MAV_SEVERITY_EMERGENCY: "EMERGENCY", M.MAV_SEVERITY_ALERT: "ALERT", M.MAV_SEVERITY_CRITICAL: "CRITICAL",
        M.MAV_SEVERITY_ERROR: "ERROR", M.MAV_SEVERITY_WARNING: "WARNING", M.MAV_SEVERITY_NOTICE: "NOTICE",
        M.MAV_SEVERITY_INFO: "INFO", M.MAV_SEVERITY_DEBUG: "DEBUG"}
-INT8, INT16, REAL32 = M.MAV_PARAM_TYPE_INT8, M.MAV_PARAM_TYPE_INT16, M.MAV_PARAM_TYPE_REAL32
-_INT_RANGE = {INT8: (-128, 127), INT16: (-32768, 32767)}
 RC_IGNORE, RC_RELEASE_HIGH = 65535, 65534
 PREARM_REPEAT_S = 30.0          # AP_Arming PREARM_DISPLAY_PERIOD
 GCS_WARN_REPEAT_S = 30.0        # failsafe_gcs_check's warning period
@@ -141,24 +143,8 @@ class DepthReading:
     nan: bool = False
 
 
-@dataclass
-class Param:
-    value: float
-    ptype: int
-
-
 def _ms(t: float) -> int:
     return int(round(t * 1000.0)) & 0xFFFFFFFF
-
-
-def _to_type(value: float, ptype: int) -> float:
-    """AP_Param::set_float: integers take the value nudged by 0.01 towards its sign, truncated,
-    then kept in the type's range."""
-    if ptype in _INT_RANGE:
-        lo, hi = _INT_RANGE[ptype]
-        v = int(value + math.copysign(0.01, value))
-        return max(lo, min(hi, v))
-    return float(value)
 
 
 class Autopilot:
@@ -191,7 +177,8 @@ class Autopilot:
         spec_grav = s["baro_spec_grav"]
         if spec_grav is None:        # "auto": what an integrator calibrates for this water
             spec_grav = rho_kg_m3 * g_m_s2 / ap.WATER_PA_PER_M_SG1
-        self.params = self._make_params(s, spec_grav)
+        self.params = sub_params(s, self.heave_channel, self.thruster_outputs, self.depth_instance, self.dry_sp2,
+                                 self.depth_sensor, spec_grav)
         self.gain = min(max(self.p(ap.PARAM_JS_GAIN_DEFAULT), 0.1), 1.0)   # joystick gain, set at boot
 
         self.armed = bool(s["armed_at_boot"])
@@ -233,50 +220,6 @@ class Autopilot:
         self._boot_params = {n: prm.value for n, prm in self.params.items()}
 
     # -- parameters ---------------------------------------------------------------------
-
-    def _make_params(self, s: dict, spec_grav: float) -> dict[str, Param]:
-        d = ap.SUB_PARAM_DEFAULTS
-        p: dict[str, Param] = {}
-
-        def add(name, value, ptype):
-            p[name] = Param(_to_type(value, ptype), ptype)
-
-        add(ap.PARAM_SYSID_THISMAV, s["system_id"], INT16)
-        add(ap.PARAM_SYSID_MYGCS, s["gcs_system_id"], INT16)
-        add(ap.PARAM_RC_OVERRIDE_TIME, s["override_timeout_s"], REAL32)
-        add(ap.PARAM_FS_PILOT_INPUT, s["fs_pilot_input"], INT8)
-        add(ap.PARAM_FS_PILOT_TIMEOUT, s["fs_pilot_timeout_s"], REAL32)
-        add(ap.PARAM_FS_GCS_ENABLE, s["fs_gcs_enable"], INT8)
-        add(ap.PARAM_FS_GCS_TIMEOUT, s["fs_gcs_timeout_s"], REAL32)
-        for name in (ap.PARAM_THR_DZ, ap.PARAM_PILOT_SPEED_UP, ap.PARAM_PILOT_SPEED_DN, ap.PARAM_PILOT_ACCEL_Z):
-            add(name, d[name], INT16)
-        for name in (ap.PARAM_JS_GAIN_DEFAULT, ap.PARAM_JS_THR_GAIN, ap.PARAM_SURFACE_DEPTH):
-            add(name, d[name], REAL32)
-        add(ap.PARAM_RCMAP_THROTTLE, self.heave_channel, INT8)
-        add(ap.PARAM_BARO_PRIMARY, self.depth_instance if self.depth_instance is not None else 0, INT8)
-        surface_pa = self.surface_hpa * 100.0
-        present = {0, 1} if (self.dry_sp2 or self.depth_sensor) else {0}
-        if self.dry_sp2 and self.depth_sensor:
-            present.add(2)
-        for i in range(3):              # the pressure each baro was calibrated to at the surface
-            add(ap.gnd_press_param(i), surface_pa if i in present else 0.0, REAL32)
-        add(ap.PARAM_BARO_SPEC_GRAV, spec_grav, REAL32)
-        for i in range(ap.RELAY_INSTANCES):
-            used = s["relays_configured"] and i in (s["valve_relay"], s["pump_relay"])
-            add(ap.relay_param(i, "FUNCTION"), ap.RELAY_FUNCTION_RELAY if used else ap.RELAY_FUNCTION_NONE, INT8)
-            add(ap.relay_param(i, "PIN"), 54 + i if used else ap.RELAY_PIN_NONE, INT16)   # AUX5, AUX6, ... GPIOs
-            add(ap.relay_param(i, "DEFAULT"), 0, INT8)
-        for n in range(1, 17):
-            if n in self.thruster_outputs:
-                fn = ap.SERVO_FUNCTION_MOTOR1 + self.thruster_outputs.index(n)
-            elif n == s["ballast_servo"]:
-                fn = s["ballast_servo_function"]
-            else:
-                fn = ap.SERVO_FUNCTION_DISABLED
-            add(ap.servo_function_param(n), fn, INT16)
-        for g, hz in ap.SUB_DEFAULT_STREAM_HZ.items():
-            add(ap.stream_rate_param(g), hz, INT16)
-        return dict(sorted(p.items()))
 
     def p(self, name: str) -> float:
         return self.params[name].value

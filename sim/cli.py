@@ -134,58 +134,8 @@ def build_parser() -> argparse.ArgumentParser:
     ve = sub.add_parser("vehicle", help="the SITL vehicle: a simulated ArduSub autopilot (as ArduSub behaves by "
                                         "default: boots disarmed, Sub's stream rates, failsafes) and heave plant "
                                         "over MAVLink 2")
-    ve.add_argument("--config", help="vehicle TOML file (default config/vehicle.toml); [sitl] configures the autopilot "
-                                     "(every ArduSub behaviour has a switch there)")
-    ve.add_argument("--endpoint", help="MAVLink endpoint, udpin:HOST:PORT or udpout:HOST:PORT (default: [sitl] endpoint)")
-    ve.add_argument("--speedup", type=_vehicle_arg("positive_float"), default=1.0, metavar="N",
-                    help="simulated time runs N times faster than the wall clock (default 1)")
-    ve.add_argument("--lockstep", type=_vehicle_arg("positive_float"), metavar="RATE_HZ",
-                    help="deterministic: advance 1/RATE_HZ simulated seconds per RC override from the GCS")
-    ve.add_argument("--fault", action="append", default=[], type=_vehicle_arg("parse_fault"), metavar="KIND:START:END",
-                    help="inject a fault over [START, END) simulated seconds (repeatable); KIND: depth-dropout, "
-                         "heartbeat-loss, depth-nan, depth-stuck")
-    ve.add_argument("--duration", type=_vehicle_arg("positive_float"), metavar="S",
-                    help="stop after S simulated seconds (default: run until SIGINT/SIGTERM)")
-    ve.add_argument("--json", metavar="FILE", help="write a summary (final state, commands, counters; the "
-                                                   "autopilot's armed state, mode, stream intervals, failsafe "
-                                                   "events and STATUSTEXTs) at exit")
-    ve.add_argument("--trace", metavar="FILE", help="write the true state as CSV, one row per physics step "
-                                                    "(per command tick in lockstep)")
-    ve.add_argument("--signing-key-file", metavar="FILE",
-                    help="MAVLink 2 signing: sign what the vehicle sends and ignore (count) every unsigned or "
-                         "wrongly signed command; the file (mode 600) holds 64 hex digits or a passphrase")
-    ve.add_argument("--send-log", metavar="FILE",
-                    help="write a CSV row per depth message sent (SCALED_PRESSURE2, GLOBAL_POSITION_INT, the CAN "
-                         "depth frame; its type in the last column) and per thruster command received, with the "
-                         "monotonic clock (the latency benchmark joins it with the daemon's trace)")
-    ve.add_argument("--initial-depth", type=_vehicle_arg("nonnegative_float"), metavar="M",
-                    help="initial depth (default: [sitl] initial_depth_m, or the scenario's)")
-    ve.add_argument("--initial-tank-kg", type=_vehicle_arg("nonnegative_float"), metavar="KG",
-                    help="initial water in the ballast tank (default: [sitl] initial_tank_kg)")
-    ve.add_argument("--net-buoyancy", type=_vehicle_arg("net_buoyancy"), metavar="KG",
-                    help="net buoyancy, positive floats up (default: [vehicle] net_buoyancy_kg, or the scenario's)")
-    ve.add_argument("--scenario", type=_vehicle_arg("scenario_name"), metavar="NAME",
-                    help="initial depth and net buoyancy of a paper scenario (paper-neutral, paper-trim, ...); "
-                         "--initial-depth and --net-buoyancy still override")
-    ve.add_argument("--can", nargs="?", const="all", type=_vehicle_arg("parse_can_roles"), metavar="ROLES",
-                    help="also speak CAN (frames of the [can] mapping and its DBC): ROLES is all (the default), "
-                         "depth (send depth frames) or commands (honour ballast/thruster frames), comma-separated; "
-                         "the vehicle status goes out either way, and MAVLink stays on")
-    ve.add_argument("--can-hub", type=_vehicle_arg("tcp_port"), metavar="PORT",
-                    help="host the virtual CAN bus in this process: a socketcand-protocol relay on 127.0.0.1:PORT "
-                         "(the vehicle's --can side joins it)")
-    ve.add_argument("--can-connect", type=_vehicle_arg("parse_host_port"), metavar="HOST:PORT",
-                    help="join this socketcand server instead (e.g. a `depth-sim can-hub`)")
-    ve.add_argument("--can-config", metavar="FILE",
-                    help="TOML file whose [can] section names the bus, the DBC and the frames (the daemon's file "
-                         "will do; default: the [can] defaults, config/auv.dbc)")
-    ve.add_argument("--can-channel", metavar="CH", help="CAN channel (default: the [can] channel)")
-    ve.add_argument("--can-thrust", default="mean", metavar="mean|SIGNAL",
-                    help="the 1-DoF plant's thrust from the jets: their mean (default) or one jet's signal (e.g. Bow)")
-    ve.add_argument("--sitl", action="append", default=[], metavar="KEY=VALUE",
-                    help="override a [sitl] key of the vehicle file (repeatable; VALUE as in TOML), e.g. "
-                         "armed_at_boot=true, mode_at_boot=ALT_HOLD, stream_defaults=sensor, fs_pilot_input=0")
-    ve.add_argument("--verbose", "-v", action="store_true", help="log more (every thruster change, resends, ...)")
+    from .vehicle_cli import add_arguments as add_vehicle_arguments
+    add_vehicle_arguments(ve)
     ve.set_defaults(func=cmd_vehicle)
 
     hub = sub.add_parser("can-hub", help="a virtual CAN bus on 127.0.0.1: the socketcand-protocol relay alone")
@@ -201,17 +151,8 @@ def cmd_can_hub(args) -> int:
 
 
 def cmd_vehicle(args) -> int:
-    from .vehicle import cmd_vehicle as run_vehicle
+    from .vehicle_cli import cmd_vehicle as run_vehicle
     return run_vehicle(args)
-
-
-def _vehicle_arg(name: str):
-    """An argparse type that imports sim.vehicle only when the option is used."""
-    def convert(text: str):
-        from . import vehicle
-        return getattr(vehicle, name)(text)
-    convert.__name__ = name
-    return convert
 
 
 def main(argv=None) -> int:

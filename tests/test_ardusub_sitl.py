@@ -78,7 +78,7 @@ def test_starts_disarmed_without_thrust_or_windup_then_arms_and_flies_the_paper_
     assert log_has(procs, "bridge", r"failsafe entered: vehicle_disarmed"), procs.log("bridge")
     # Three summary lines in hold with depth: the vehicle stays disarmed, with depth, for 10 s
     # of mission or more (however late the vehicle's first sample came on a busy machine).
-    held_with_depth = re.compile(r"\| depth [0-9.]+ m sp [^|]*\|[^|]*\|[^|]*\| failsafe hold")
+    held_with_depth = re.compile(r"\| depth [0-9.]+ m sp [^|]*\|[^|]*\|[^|]*\| frames refused \d+ \| failsafe hold")
     assert sitl.wait_for(lambda: len(held_with_depth.findall(procs.log("bridge"))) >= 3, 60)
     pilot = gcs(mav_client, port)
     assert command(pilot, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mavlink.MAV_RESULT_ACCEPTED
