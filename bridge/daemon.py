@@ -35,7 +35,7 @@ from .params import BY_NAME, PARAMS, from_wire, to_wire
 from .ratelog import RateGate
 from .sd_notify import Supervision, status_line
 from .setpoint import Setpoint
-from .transports import TickRecord, Transport
+from .transports import CommandResult, TickRecord, Transport
 
 
 def build_extra_transports(cfg, daemon) -> list:
@@ -50,6 +50,14 @@ def build_extra_transports(cfg, daemon) -> list:
     return out
 
 log = logging.getLogger("depth-bridge")
+
+
+def _safe_counters(t) -> dict:
+    try:
+        return t.counters()
+    except Exception as e:          # another transport's bookkeeping must not break the status answer
+        return {"error": repr(e)}
+
 
 TRACE_COLUMNS = ("t_s", "setpoint_m", "depth_m", "heave_m_s", "tank_kg", "u_c_n", "u1_kg_s", "u2_n",
                  "ballast_cmd", "pwm_cmd", "saturated", "failsafe", "sample_age_s", "lateness_s",
@@ -294,6 +302,71 @@ class Daemon:
             log.warning("%s%s", reason, more)
             self.event("setpoint_refused", reason + more, "warning")
         return False, self.last_setpoint_m, reason
+
+    # -- shore: commands and status (called by a shore link in the loop thread) -------------
+    def shore_command(self, name: str, args: dict, t_s: float, origin: str = "zenoh") -> CommandResult:
+        """A command from shore, its form already checked by the link (bridge.zenoh_config.parse_command):
+        ``setpoint`` {"depth_m": z} (refused above the surface or deeper than [failsafe] max_depth_m),
+        ``hold`` (the current valid sample's depth; refused without one), ``resume`` (the configured
+        [setpoint] depth_m).  What passes goes through ``external_setpoint``, which applies the
+        [setpoint] source and min_m..max_m rules as for every bus.  Call it from the loop thread."""
+        if name == "setpoint":
+            z = args["depth_m"]
+            limit = self.cfg["failsafe"]["max_depth_m"]
+            if z < 0.0:
+                return self._refuse_shore("out_of_range", f"depth_m = {z:g}: above the surface "
+                                                          f"(depth is positive down)", z)
+            if z > limit:
+                return self._refuse_shore("out_of_range", f"depth_m = {z:g}: deeper than the max-depth "
+                                                          f"failsafe [failsafe] max_depth_m = {limit:g}", z)
+        elif name == "hold":
+            s = self.validator.latest
+            if s is None or t_s - s.t_s > self.cfg["depth"]["timeout_s"]:
+                return self._refuse_shore("no_sample", "no valid depth sample to hold")
+            z = s.depth_m
+        elif name == "resume":
+            z = self.cfg["setpoint"]["depth_m"]
+        else:
+            raise ValueError(f"unknown shore command {name!r}")
+        accepted, in_force, reason = self.external_setpoint(z, origin=origin)
+        return CommandResult(accepted, reason, in_force, z)
+
+    def _refuse_shore(self, kind: str, reason: str, requested_m: float | None = None) -> CommandResult:
+        return CommandResult(False, reason, self.last_setpoint_m, requested_m, kind)
+
+    def status(self) -> dict:
+        """The daemon's part of the shore status document (docs/shore.md, "Status reply"), from its
+        own state; the link adds its envelope (schema, vehicle, times, the last record) and its own
+        config section.  Call it from the loop thread."""
+        c = self.cfg
+        lat = sorted(self.lateness.recent(1000))
+        n = len(lat)
+        return {
+            "failsafe_causes": sorted(k for k, on in self.failsafes.active.items() if on),
+            "mission_started": self.mission_t0 is not None,
+            "autopilot": self.autopilot_status(),
+            "config": {
+                # the values in force: a MAVLink PARAM_SET changes them in cfg
+                "file": str(c.path), "allocation": c["controller"]["allocation"], "rate_hz": c.controller.rate_hz,
+                "speedup": self.clock.speedup, "lockstep": self.lockstep,
+                "k_pi": c["controller"]["k_pi"], "tau_pi_s": c["controller"]["tau_pi_s"],
+                "tau_f_s": c["controller"]["tau_f_s"],
+                "depth_source": c["depth"]["source"], "actuators": c["outputs"]["actuators"],
+                "setpoint": {k: c["setpoint"][k] for k in ("source", "depth_m", "min_m", "max_m")},
+                "failsafe": {k: c["failsafe"][k] for k in ("max_depth_m", "depth_action", "heartbeat_action",
+                                                           "heartbeat_timeout_s")},
+            },
+            "counters": {
+                "loop": {"ticks": self.ticks, "overruns": self.overruns, "skipped_ticks": self.skipped_ticks,
+                         "stale_ticks": self.stale_ticks, "lateness_max_s": self.max_lateness_s,
+                         "lateness_median_s_last1000": lat[n // 2] if n else None,
+                         "lateness_p99_s_last1000": lat[min(n - 1, int(n * 0.99))] if n else None},
+                "samples_accepted": self.validator.accepted,
+                "samples_rejected": dict(self.validator.rejected),
+                "failsafe_entries": dict(self.failsafes.entries),
+                "transports": {t.name: _safe_counters(t) for t in self.transports},
+            },
+        }
 
     def event(self, kind: str, text: str, severity: str = "info") -> None:
         for t in self.transports:

@@ -6,7 +6,9 @@ adapter behind BusABC).  Three roles:
 - a depth source offers samples to the shared DepthValidator (the loop
   only ever reads ``validator.latest``);
 - an actuator sink turns (ballast_cmd, pwm_cmd) into frames or messages;
-- a telemetry sink receives one record per tick and the daemon's events.
+- a telemetry sink receives one record per tick and the daemon's events;
+- a shore link (Zenoh) carries commands and status queries to the daemon
+  through ``ShoreEndpoint``, the only part of the daemon it holds.
 
 A transport may play several roles (the MAVLink node is all three).  Its
 inputs are either file descriptors the loop select()s on between ticks
@@ -20,7 +22,7 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
-from typing import Callable, NamedTuple
+from typing import Callable, NamedTuple, Protocol
 
 
 class TickRecord(NamedTuple):
@@ -88,3 +90,34 @@ class ActuatorSink(ABC):
 
     def release(self) -> None:
         """On a clean exit, after neutral: hand the outputs back (an RC override released)."""
+
+
+class CommandResult(NamedTuple):
+    """What the daemon made of one command from shore (``ShoreEndpoint.shore_command``)."""
+
+    accepted: bool
+    reason: str                    # "ok", or why it was refused (shown to the operator as it is)
+    setpoint_m: float              # the setpoint in force after the command (NaN before the first tick)
+    requested_m: float | None = None   # the depth the command asked for (None: it named none)
+    refused_kind: str | None = None    # "out_of_range", "no_sample": refused by the shore-command check,
+    #                                    which the link reports (log line, event) as it reports a command
+    #                                    refused on arrival.  None when accepted, or when the setpoint rule
+    #                                    refused it (the daemon's setpoint_refused event reports that).
+
+
+class ShoreEndpoint(Protocol):
+    """What a shore link may use of the daemon, and only from the loop thread (in ``service`` or
+    ``on_tick``).
+
+    The link checks a command's form (its key, JSON, types) in its own
+    threads; what a command means for the vehicle (depth limits, holding the
+    current depth, the configured setpoint) and what the status says are
+    the daemon's.  ``bridge.daemon.Daemon`` is one.
+    """
+
+    def shore_command(self, name: str, args: dict, t_s: float) -> CommandResult:
+        """Apply a checked command (``setpoint`` {"depth_m": z}, ``hold``, ``resume``) at tick time t_s."""
+
+    def status(self) -> dict:
+        """The daemon's part of the status document: failsafe_causes, mission_started, autopilot,
+        config, counters.  Built when called; the caller encodes it before the loop goes on."""

@@ -17,11 +17,23 @@ Nothing here can hold the control loop:
 - One background thread opens the session (retrying while no router is
   there), encodes the records and puts them, with CongestionControl.DROP,
   so a stalled subscriber or router costs records, never time.
-- Queries arrive in Zenoh's threads.  Status is answered there from the
-  last tick's record.  A command is checked there (malformed JSON, types,
-  unknown keys are refused at once), queued, and applied by ``service``
-  in the loop thread at the start of the next tick through
-  ``daemon.external_setpoint``; the publisher thread sends the answer.
+- Queries arrive in Zenoh's threads, which never read the daemon's state.
+  A command is checked there (malformed JSON, types, unknown keys are
+  refused at once), queued, and handed by ``service``, in the loop thread
+  at the start of the next tick, to the daemon's ``shore_command``: what
+  a command means (depth limits, hold, resume) is the daemon's policy.
+  A status query is queued the same way and answered in the loop thread
+  after the next tick, once its commands are out (``on_tick``; before
+  the first tick, ``service``): every waiting query from one document
+  built then (``Daemon.status`` inside this link's envelope), so an answer
+  is the state of the tick just done and comes at most one tick late.
+  The publisher thread sends the answers.
+- A loop that stops ticking leaves a status query waiting: the publisher
+  thread answers it with an error after ``STATUS_WAIT_S`` (or two
+  periods, if longer), saying when the last tick was, rather than with
+  the daemon's state read from another thread.
+
+The link talks to the daemon only through ``bridge.transports.ShoreEndpoint``.
 """
 from __future__ import annotations
 
@@ -35,7 +47,7 @@ from collections import deque
 import zenoh
 
 from .ratelog import RateLimitedLog
-from .transports import TickRecord, Transport
+from .transports import CommandResult, ShoreEndpoint, TickRecord, Transport
 from .zenoh_config import (COMMANDS, SCHEMA_VERSION, CommandError, daemon_session_config, effective_mode,
                            endpoints, keys, parse_command)
 
@@ -43,6 +55,8 @@ log = logging.getLogger("depth-bridge")
 
 EVENT_QUEUE = 1024
 COMMAND_QUEUE = 16
+STATUS_QUEUE = 64               # status queries waiting for the next tick; more are refused at once
+STATUS_WAIT_S = 1.0             # a status query the loop has not answered by then is answered with an error
 OPEN_TIMEOUT_MS = 1000          # a client's open() gives up after this and is retried
 RETRY_PERIOD_S = 1.0
 CLOSE_JOIN_S = 2.0
@@ -84,19 +98,16 @@ def dumps(doc: dict) -> str:
     return json.dumps(doc, separators=(",", ":"), allow_nan=False)
 
 
-def _safe_counters(t) -> dict:
-    try:
-        return t.counters()
-    except Exception as e:          # another transport's bookkeeping must not break the status answer
-        return {"error": repr(e)}
+def _error_doc(reason: str) -> dict:
+    return {"schema": SCHEMA_VERSION, "kind": "error", "reason": reason}
 
 
 class ZenohTransport(Transport):
     name = "zenoh"
 
-    def __init__(self, cfg, daemon):
+    def __init__(self, cfg, endpoint: ShoreEndpoint):
         self.cfg = cfg
-        self.daemon = daemon
+        self.endpoint = endpoint
         z = cfg["zenoh"]
         self.vehicle = z["vehicle"]
         self.keys = keys(self.vehicle)
@@ -109,10 +120,13 @@ class ZenohTransport(Transport):
         self.commands = z["commands"]
         rate = z["telemetry_rate_hz"]
         self.every = 1 if rate <= 0 else max(1, round(cfg.controller.rate_hz / rate))
+        self.status_wait_s = max(STATUS_WAIT_S, 2.0 / cfg.controller.rate_hz)
         self._q: deque = deque(maxlen=z["queue_size"])
         self._events: deque = deque(maxlen=EVENT_QUEUE)
         self._cmds: deque = deque()              # (query, name, args) for the loop thread
         self._replies: deque = deque()           # (query, ok, doc) for the publisher thread
+        self._status_q: deque = deque()          # (query, monotonic arrival) for the loop thread, under _lock
+        self._status_replies: deque = deque()    # (query, ok, text) for the publisher thread
         self._wake = threading.Event()
         self._stopping = threading.Event()
         self._lock = threading.Lock()            # for what both the loop and Zenoh's threads write
@@ -147,6 +161,8 @@ class ZenohTransport(Transport):
         self._last = rec
         self._last_wall_s = wall
         self._n_ticks += 1
+        if self._status_q:
+            self._answer_status()
         if self._n_ticks % self.every:
             return
         q = self._q
@@ -174,16 +190,22 @@ class ZenohTransport(Transport):
         while cmds:
             query, name, args = cmds.popleft()
             try:
-                ok, doc = self._apply(name, args, t_s)
+                r = self.endpoint.shore_command(name, args, t_s)
             except Exception as e:             # never into the loop
                 log.error("zenoh: command %s failed: %r", name, e)
-                ok, doc = False, self._answer(name, False, f"internal error: {e!r}")
-            if ok:
+                r = CommandResult(False, f"internal error: {e!r}", self._setpoint_in_force())
+            if r.refused_kind is not None:
+                self._report_refusal("loop:" + r.refused_kind, name, r.reason)
+            extra = {} if r.requested_m is None else {"requested_m": r.requested_m}
+            doc = self._answer(name, r.accepted, r.reason, r.setpoint_m, **extra)
+            if r.accepted:
                 self.c_loop["commands_applied"] += 1
             else:
                 self.c_loop["commands_refused_by_daemon"] += 1
-            self._replies.append((query, ok, doc))
+            self._replies.append((query, r.accepted, doc))
             self._wake.set()
+        if self._status_q and self._last is None:     # no tick yet (lockstep waits for the vehicle)
+            self._answer_status()
 
     def counters(self) -> dict:
         with self._lock:
@@ -208,48 +230,29 @@ class ZenohTransport(Transport):
                         log.warning("zenoh: close: %r", e)
 
     # -- commands: checked in Zenoh's thread, applied in the loop thread --------------------
-    def _answer(self, name: str, accepted: bool, reason: str, **extra) -> dict:
+    def _setpoint_in_force(self) -> float | None:
+        """The setpoint of the last tick, as its record carried it (None before the first tick)."""
+        rec = self._last
+        return None if rec is None else rec.setpoint_m
+
+    def _answer(self, name: str, accepted: bool, reason: str, setpoint_m: float | None, **extra) -> dict:
         return {"schema": SCHEMA_VERSION, "kind": "command_reply", "vehicle": self.vehicle, "command": name,
-                "accepted": accepted, "reason": reason, "setpoint_m": _num(self.daemon.last_setpoint_m), **extra}
+                "accepted": accepted, "reason": reason, "setpoint_m": _num(setpoint_m), **extra}
 
-    def _apply(self, name: str, args: dict, t_s: float) -> tuple[bool, dict]:
-        d = self.daemon
-        if name == "setpoint":
-            z = args["depth_m"]
-            limit = d.cfg["failsafe"]["max_depth_m"]
-            if z < 0.0:
-                return self._refused_in_loop(name, "out_of_range", f"depth_m = {z:g}: above the surface "
-                                                                   f"(depth is positive down)", requested_m=z)
-            if z > limit:
-                return self._refused_in_loop(name, "out_of_range", f"depth_m = {z:g}: deeper than the max-depth "
-                                             f"failsafe [failsafe] max_depth_m = {limit:g}", requested_m=z)
-        elif name == "hold":
-            s = d.validator.latest
-            if s is None or t_s - s.t_s > d.cfg["depth"]["timeout_s"]:
-                return self._refused_in_loop(name, "no_sample", "no valid depth sample to hold")
-            z = s.depth_m
-        else:                                   # resume: the configured setpoint
-            z = d.cfg["setpoint"]["depth_m"]
-        accepted, in_force, reason = d.external_setpoint(z, origin="zenoh")
-        return accepted, self._answer(name, accepted, reason, requested_m=z, setpoint_m=_num(in_force))
-
-    def _refused_in_loop(self, name: str, kind: str, reason: str, **extra) -> tuple[bool, dict]:
-        """A command the loop refuses (its value against the daemon's state): logged at a
-        bounded rate and an event, as the ones refused on arrival."""
-        self._warn.warning("loop:" + kind, "zenoh: command %s refused: %s", name, reason)
+    def _report_refusal(self, kind: str, name: str, reason: str) -> None:
+        """A refused command, on arrival or by the daemon: logged at a bounded rate per kind (as
+        for MAVLink and CAN, a flood of bad commands must not flood the log) and an event."""
+        self._warn.warning(kind, "zenoh: command %s refused: %s", name, reason)
         self._queue_event("command_refused", f"command {name} refused: {reason}", "warning")
-        return False, self._answer(name, False, reason, **extra)
 
     def _refuse(self, query, name: str, kind: str, reason: str) -> None:
         with self._lock:
             r = self.c_zenoh["commands_refused"]
             r[kind] = r.get(kind, 0) + 1
-        # At a bounded rate per kind, as for MAVLink and CAN: a flood of bad commands must
-        # not flood the log.  Every one is still counted, answered and an event.
-        self._warn.warning(kind, "zenoh: command %s refused: %s", name, reason)
-        self._queue_event("command_refused", f"command {name} refused: {reason}", "warning")
+        self._report_refusal(kind, name, reason)        # every one counted, answered and an event
         try:
-            query.reply_err(dumps(self._answer(name, False, reason)), encoding=self._json)
+            query.reply_err(dumps(self._answer(name, False, reason, self._setpoint_in_force())),
+                            encoding=self._json)
         finally:
             query.drop()
 
@@ -282,58 +285,76 @@ class ZenohTransport(Transport):
             return
         self._cmds.append((query, name, args))
 
-    # -- status: answered in Zenoh's thread from the last tick ------------------------------
-    def status(self) -> dict:
-        d, c = self.daemon, self.cfg
-        rec = self._last
-        state = telemetry_record(self.vehicle, self._seq, rec, self._last_wall_s) if rec is not None else None
-        lat = sorted(d.lateness.recent(1000))
-        n = len(lat)
-        z = c["zenoh"]
-        return {
-            "schema": SCHEMA_VERSION, "kind": "status", "vehicle": self.vehicle, "wall_time_s": time.time(),
-            "uptime_s": time.time() - self._t0_wall,
-            "state": state,
-            "failsafe_causes": sorted(k for k, on in d.failsafes.active.items() if on),
-            "mission_started": d.mission_t0 is not None,
-            "autopilot": d.autopilot_status(),
-            "config": {
-                # the values in force: a MAVLink PARAM_SET changes them in cfg
-                "file": str(c.path), "allocation": c["controller"]["allocation"], "rate_hz": c.controller.rate_hz,
-                "speedup": d.clock.speedup, "lockstep": d.lockstep,
-                "k_pi": c["controller"]["k_pi"], "tau_pi_s": c["controller"]["tau_pi_s"],
-                "tau_f_s": c["controller"]["tau_f_s"],
-                "depth_source": c["depth"]["source"], "actuators": c["outputs"]["actuators"],
-                "setpoint": {k: c["setpoint"][k] for k in ("source", "depth_m", "min_m", "max_m")},
-                "failsafe": {k: c["failsafe"][k] for k in ("max_depth_m", "depth_action", "heartbeat_action",
-                                                           "heartbeat_timeout_s")},
-                "zenoh": {"mode": self.mode, "connect": endpoints(self.zconf, "connect"),
-                          "listen": endpoints(self.zconf, "listen"), "lease_s": z["lease_s"],
-                          "telemetry_rate_hz": c.controller.rate_hz / self.every, "commands": self.commands},
-            },
-            "counters": {
-                "loop": {"ticks": d.ticks, "overruns": d.overruns, "skipped_ticks": d.skipped_ticks,
-                         "stale_ticks": d.stale_ticks, "lateness_max_s": d.max_lateness_s,
-                         "lateness_median_s_last1000": lat[n // 2] if n else None,
-                         "lateness_p99_s_last1000": lat[min(n - 1, int(n * 0.99))] if n else None},
-                "samples_accepted": d.validator.accepted,
-                "samples_rejected": dict(d.validator.rejected),
-                "failsafe_entries": dict(d.failsafes.entries),
-                "transports": {t.name: _safe_counters(t) for t in d.transports},
-            },
-        }
-
+    # -- status: queued in Zenoh's thread, answered in the loop thread --------------------------
     def _on_status(self, query) -> None:
+        """Zenoh's thread: queue for the next tick (a full queue or a stopping daemon: an error now)."""
         with self._lock:
             self.c_zenoh["status_queries"] += 1
+            queued = not self._stopping.is_set() and len(self._status_q) < STATUS_QUEUE
+            if queued:
+                self._status_q.append((query, time.monotonic()))
+        if not queued:
+            self._send_status(query, False, dumps(_error_doc("too many status queries waiting, "
+                                                             "or the daemon is stopping")))
+
+    def _answer_status(self) -> None:
+        """The loop thread: one document for every query waiting, encoded here so that it is one
+        moment of the daemon's state and no other thread reads it."""
         try:
-            query.reply(self.keys["status"], dumps(self.status()), encoding=self._json)
+            text, ok = dumps(self.status()), True
         except Exception as e:
             log.error("zenoh: status query failed: %r", e)
-            try:
-                query.reply_err(dumps({"schema": SCHEMA_VERSION, "kind": "error", "reason": repr(e)}))
-            except Exception:
-                pass
+            text, ok = dumps(_error_doc(repr(e))), False
+        with self._lock:
+            waiting = list(self._status_q)
+            self._status_q.clear()
+        for query, _ in waiting:
+            self._status_replies.append((query, ok, text))
+        self._wake.set()
+
+    def status(self) -> dict:
+        """The status document (docs/shore.md): this link's envelope and config section around the
+        daemon's own part.  Loop thread only."""
+        rec = self._last
+        state = telemetry_record(self.vehicle, self._seq, rec, self._last_wall_s) if rec is not None else None
+        body = self.endpoint.status()
+        now = time.time()
+        doc = {"schema": SCHEMA_VERSION, "kind": "status", "vehicle": self.vehicle, "wall_time_s": now,
+               "uptime_s": now - self._t0_wall, "state": state, **body}
+        z = self.cfg["zenoh"]
+        doc["config"]["zenoh"] = {"mode": self.mode, "connect": endpoints(self.zconf, "connect"),
+                                  "listen": endpoints(self.zconf, "listen"), "lease_s": z["lease_s"],
+                                  "telemetry_rate_hz": self.cfg.controller.rate_hz / self.every,
+                                  "commands": self.commands}
+        return doc
+
+    def _expire_status(self) -> None:
+        """The publisher thread: status queries the loop has not answered within status_wait_s
+        (it stopped ticking) get an error that says when its last tick was."""
+        if not self._status_q:
+            return
+        limit = time.monotonic() - self.status_wait_s
+        with self._lock:
+            late = []
+            while self._status_q and self._status_q[0][1] < limit:
+                late.append(self._status_q.popleft())
+        if not late:
+            return
+        last = "no tick yet" if self._last is None else f"the last tick was {time.time() - self._last_wall_s:.1f} s ago"
+        reason = f"the control loop did not answer within {self.status_wait_s:g} s ({last})"
+        self._warn.warning("status_unanswered", "zenoh: status query unanswered: %s", reason)
+        text = dumps(_error_doc(reason))
+        for query, _ in late:
+            self._send_status(query, False, text)
+
+    def _send_status(self, query, ok: bool, text: str) -> None:
+        try:
+            if ok:
+                query.reply(self.keys["status"], text, encoding=self._json)
+            else:
+                query.reply_err(text, encoding=self._json)
+        except Exception as e:
+            log.warning("zenoh: status reply failed: %r", e)
         finally:
             query.drop()
 
@@ -347,6 +368,7 @@ class ZenohTransport(Transport):
                     continue
                 self._wake.wait(0.5)
                 self._wake.clear()
+                self._expire_status()
                 self._flush()
             self._flush()
         except Exception as e:                      # the daemon goes on without telemetry
@@ -386,9 +408,10 @@ class ZenohTransport(Transport):
             self._q.popleft()
             n += 1
         self.c_pub["records_unsent_no_session"] += n
-        while self._replies:            # cannot happen without a session, but never leave a query hanging
-            q, _, _ = self._replies.popleft()
-            q.drop()
+        for replies in (self._replies, self._status_replies):   # cannot happen without a session, but
+            while replies:                                       # never leave a query hanging
+                q, _, _ = replies.popleft()
+                q.drop()
 
     def _put(self, pub, text: str) -> bool:
         t0 = time.perf_counter()
@@ -413,6 +436,8 @@ class ZenohTransport(Transport):
         while True:
             while self._replies:
                 self._send_reply(*self._replies.popleft())
+            while self._status_replies:
+                self._send_status(*self._status_replies.popleft())
             while self._events:
                 kind, text, sev, t, wall = self._events.popleft()
                 self._ev_seq += 1
@@ -444,10 +469,16 @@ class ZenohTransport(Transport):
         while self._cmds:                           # commands that never reached a tick
             q, name, _ = self._cmds.popleft()
             try:
-                q.reply_err(dumps(self._answer(name, False, "the daemon is stopping")), encoding=self._json)
+                q.reply_err(dumps(self._answer(name, False, "the daemon is stopping", self._setpoint_in_force())),
+                            encoding=self._json)
             except Exception:
                 pass
             q.drop()
+        with self._lock:                            # status queries too
+            waiting = list(self._status_q)
+            self._status_q.clear()
+        for q, _ in waiting:
+            self._send_status(q, False, dumps(_error_doc("the daemon is stopping")))
         if s is None:
             return
         try:

@@ -4,8 +4,9 @@ Each input is a command name (one of setpoint/hold/resume, another word,
 or a wildcard) and a payload of arbitrary bytes.  It goes to
 ``bridge.zenoh_config.parse_command`` directly, and as a query to
 ``ZenohTransport._on_command`` (Zenoh's thread) followed by ``service``
-(the loop thread), with a stand-in for the daemon that uses the Daemon's
-own ``external_setpoint``.  No session is opened.  Invariants: the check
+(the loop thread), with a stand-in shore endpoint whose policy is the
+Daemon's own ``shore_command`` and ``external_setpoint``.  No session is
+opened.  Invariants: the check
 raises nothing but CommandError, with a known kind; a command it takes is
 {} or a finite depth; every query is answered exactly once; a setpoint the
 daemon takes is within [0, max_depth_m] and ends clamped to the setpoint
@@ -27,9 +28,10 @@ from _harness import ROOT, main  # noqa: E402
 import atheris  # noqa: E402
 
 with atheris.instrument_imports(include=["bridge"]):
-    from bridge.daemon import Daemon
+    from bridge.daemon import SETPOINT_EVENT_S, Daemon
     from bridge.daemon_config import DaemonConfig
     from bridge.depth import DepthValidator
+    from bridge.ratelog import RateGate
     from bridge.setpoint import Setpoint
     from bridge.zenoh_config import COMMANDS, CommandError, parse_command
     from bridge.zenoh_transport import ZenohTransport
@@ -61,7 +63,12 @@ class Query:
 
 
 class Loop:
+    """A ShoreEndpoint (bridge.transports) with the Daemon's own command policy."""
+
+    shore_command = Daemon.shore_command
+    _refuse_shore = Daemon._refuse_shore
     external_setpoint = Daemon.external_setpoint
+    _refuse_setpoint = Daemon._refuse_setpoint
     event = Daemon.event
 
     def __init__(self, cfg):
@@ -69,6 +76,11 @@ class Loop:
         self.cfg, self.setpoint, self.transports = cfg, Setpoint(cfg), []
         self.validator = DepthValidator(d["min_m"], d["max_m"], d["max_rate_m_s"], d["timeout_s"])
         self.last_setpoint_m = cfg["setpoint"]["depth_m"]
+        self.setpoints_accepted = self.setpoints_refused = 0
+        self._input_gate = RateGate(SETPOINT_EVENT_S)
+
+    def status(self):
+        return {"config": {}, "counters": {}}
 
 
 class Rig:

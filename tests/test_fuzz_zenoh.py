@@ -6,7 +6,8 @@ unknown and missing keys, deep nesting, over-long payloads, unknown command
 names and wildcard keys, out-of-range depths, and floods.  First the check
 itself (``bridge.zenoh_config.parse_command``), then the daemon's command
 path (``ZenohTransport._on_command`` in Zenoh's thread, ``service`` in the
-loop thread) with stand-in query objects and the daemon's own
+loop thread) with stand-in query objects and a stand-in shore endpoint
+whose policy is the Daemon's own ``shore_command`` and
 ``external_setpoint``, and last one flood of a real daemon's command key
 over a real Zenoh session on 127.0.0.1.
 """
@@ -217,8 +218,11 @@ class FakeQuery:
 
 
 class LoopStandIn:
-    """The parts of the Daemon the command path uses, with the Daemon's own external_setpoint."""
+    """A ShoreEndpoint (bridge.transports) whose command policy is the Daemon's own: shore_command,
+    external_setpoint and what they use of the daemon's state."""
 
+    shore_command = Daemon.shore_command
+    _refuse_shore = Daemon._refuse_shore
     external_setpoint = Daemon.external_setpoint
     _refuse_setpoint = Daemon._refuse_setpoint
     event = Daemon.event
@@ -232,6 +236,9 @@ class LoopStandIn:
         self.last_setpoint_m = cfg["setpoint"]["depth_m"]
         self.setpoints_accepted = self.setpoints_refused = 0
         self._input_gate = RateGate(SETPOINT_EVENT_S)
+
+    def status(self):
+        return {"config": {}, "counters": {}}
 
 
 @pytest.fixture(scope="module")
@@ -324,6 +331,37 @@ def test_out_of_range_setpoints_are_refused_by_the_daemon_and_change_nothing(cmd
         (ok, doc), = _reply_of(t, q)
         assert not ok and reason in doc["reason"] and doc["requested_m"] == z
         assert loop.setpoint.external_m is None and t.counters()["commands_refused_by_daemon"] == 1
+    finally:
+        t.close()
+
+
+def test_hold_takes_the_current_valid_sample_and_resume_the_configured_setpoint(cmd_cfg):
+    loop, t = rig(cmd_cfg)
+    try:
+        q = FakeQuery("auv/auv1/depth/cmd/hold", b"")
+        t._on_command(q)
+        t.service(1.0)                        # no sample yet: refused by the daemon, reported by the link
+        (ok, doc), = _reply_of(t, q)
+        assert not ok and doc["reason"] == "no valid depth sample to hold" and "requested_m" not in doc
+        assert doc["setpoint_m"] == 3.0 and loop.setpoint.external_m is None
+        assert [e[0] for e in t._events] == ["command_refused"]
+        assert t._events[0][1] == "command hold refused: no valid depth sample to hold"
+        assert t.counters()["commands_refused_by_daemon"] == 1 and loop.setpoints_refused == 0
+        loop.validator.offer(1.0, 4.25)
+        for name, t_s, want in (("hold", 1.2, 4.25), ("resume", 1.3, 3.0)):
+            q = FakeQuery(f"auv/auv1/depth/cmd/{name}", b"{}")
+            t._on_command(q)
+            t.service(t_s)
+            (ok, doc), = _reply_of(t, q)
+            assert ok and doc["reason"] == "ok" and doc["requested_m"] == want and doc["setpoint_m"] == want, doc
+            assert loop.setpoint.external_m == want
+        # a sample older than [depth] timeout_s is no depth to hold
+        q = FakeQuery("auv/auv1/depth/cmd/hold", b"")
+        t._on_command(q)
+        t.service(1.0 + cmd_cfg["depth"]["timeout_s"] + 0.01)
+        (ok, doc), = _reply_of(t, q)
+        assert not ok and doc["reason"] == "no valid depth sample to hold"
+        assert t.counters()["commands_applied"] == 2 and loop.setpoints_accepted == 2
     finally:
         t.close()
 

@@ -9,10 +9,11 @@ import pytest
 
 from bridge.config import ConfigError
 from bridge.daemon_config import DaemonConfig
-from bridge.transports import TickRecord
+from bridge.transports import CommandResult, TickRecord
 from bridge.zenoh_config import (CommandError, _get, check_command_security, keys, parse_command,
                                  session_config)
-from bridge.zenoh_transport import EVENT_FIELDS, TELEMETRY_FIELDS, ZenohTransport, telemetry_record
+from bridge.zenoh_transport import (EVENT_FIELDS, STATUS_QUEUE, TELEMETRY_FIELDS, ZenohTransport,
+                                    telemetry_record)
 from controller.complementary import ControlOutput
 from sim import sitl
 from tests.test_zenoh_helpers import CONFIG, ZENOH_TOML, daemon_config
@@ -221,15 +222,26 @@ def test_the_shore_doc_lists_every_record_field():
 
 
 # --- the loop thread's cost ------------------------------------------------------------------------
-class _FakeDaemon:
-    def __init__(self, cfg):
-        self.cfg = cfg
-        self.last_setpoint_m = 5.0
+class _FakeEndpoint:
+    """A ShoreEndpoint (bridge.transports): all the transport may use of the daemon."""
+
+    def __init__(self):
+        self.commands = []               # (name, args, t_s) as the loop thread handed them over
+        self.status_calls = 0
+
+    def shore_command(self, name, args, t_s):
+        self.commands.append((name, args, t_s))
+        return CommandResult(True, "ok", 4.0, args.get("depth_m"))
+
+    def status(self):
+        self.status_calls += 1
+        return {"failsafe_causes": [], "mission_started": True, "autopilot": None,
+                "config": {"file": "bridge.toml"}, "counters": {"loop": {"ticks": self.status_calls}}}
 
 
 def test_on_tick_costs_microseconds_and_drops_oldest_when_the_publisher_is_behind(tmp_path):
     cfg = DaemonConfig(daemon_config(tmp_path, 14551, zenoh={"queue_size": 64}))
-    t = ZenohTransport(cfg, _FakeDaemon(cfg))      # not started: nothing drains the queue
+    t = ZenohTransport(cfg, _FakeEndpoint())      # not started: nothing drains the queue
     out = ControlOutput(0.5, 1.2, 3e-5, 1.1, 0, 10, False)
     recs = [TickRecord(i * 0.1, 5.0, 4.5, out, 0, 10, None, 0.02, 0.0003) for i in range(20000)]
     t0 = time.perf_counter()
@@ -246,8 +258,128 @@ def test_on_tick_costs_microseconds_and_drops_oldest_when_the_publisher_is_behin
 def test_decimation(tmp_path):
     cfg = DaemonConfig(daemon_config(tmp_path, 14551, controller={"rate_hz": 50.0},
                                      zenoh={"telemetry_rate_hz": 10.0}))
-    t = ZenohTransport(cfg, _FakeDaemon(cfg))
+    t = ZenohTransport(cfg, _FakeEndpoint())
     for i in range(100):
         t.on_tick(TickRecord(i * 0.02, 5.0, 4.5, None, 0, 0, None, 0.02, 0.0))
     assert t.counters()["records_queued"] == 20
     t.close()
+
+
+# --- status and commands: queued in Zenoh's thread, answered in the loop thread ---------------------------
+class _Query:
+    """What ZenohTransport uses of a zenoh.Query."""
+
+    def __init__(self, key, payload=b""):
+        self.key_expr = key
+        self.payload = None if payload is None else type("P", (), {"to_bytes": lambda _s: payload})()
+        self.replies = []                    # (ok, reply key or None, document)
+        self.dropped = 0
+
+    def reply(self, key, text, encoding=None):
+        self.replies.append((True, key, json.loads(text)))
+
+    def reply_err(self, text, encoding=None):
+        self.replies.append((False, None, json.loads(text)))
+
+    def drop(self):
+        self.dropped += 1
+
+
+def _send_status_replies(t):
+    while t._status_replies:                  # what the publisher thread does with a session
+        t._send_status(*t._status_replies.popleft())
+
+
+STATUS_KEYS = ("schema", "kind", "vehicle", "wall_time_s", "uptime_s", "state", "failsafe_causes",
+               "mission_started", "autopilot", "config", "counters")
+
+
+def test_status_is_answered_after_the_next_tick_from_the_daemons_document(tmp_path):
+    cfg = DaemonConfig(daemon_config(tmp_path, 14551, controller={"rate_hz": 50.0},
+                                     zenoh={"telemetry_rate_hz": 10.0}))
+    ep = _FakeEndpoint()
+    t = ZenohTransport(cfg, ep)
+    try:
+        q1, q2 = _Query("auv/auv1/depth/status"), _Query("auv/*/depth/status")
+        t._on_status(q1)
+        t._on_status(q2)                       # Zenoh's thread: queued, the daemon not asked
+        assert ep.status_calls == 0 and not q1.replies and not t._status_replies
+        t.service(0.0)                          # before the first tick: answered there
+        assert ep.status_calls == 1
+        _send_status_replies(t)
+        t.on_tick(TickRecord(0.0, 5.0, 4.5, None, 0, 0, "hold", 0.01, 0.0005))
+        t._on_status(q3 := _Query("auv/auv1/depth/status"))
+        t.service(0.02)
+        assert ep.status_calls == 1 and not t._status_replies      # ticks run: answered after this one
+        rec = TickRecord(0.02, 5.0, 4.5, None, 0, 0, "hold", 0.01, 0.0005)
+        t.on_tick(rec)
+        assert ep.status_calls == 2
+        _send_status_replies(t)
+        (ok, key, first), = q1.replies
+        assert ok and key == "auv/auv1/depth/status" and q2.replies == q1.replies    # one document for both
+        assert tuple(first) == STATUS_KEYS and first["kind"] == "status" and first["state"] is None
+        (ok, key, doc), = q3.replies
+        assert ok and key == "auv/auv1/depth/status" and tuple(doc) == STATUS_KEYS and q3.dropped == 1
+        assert doc["schema"] == 1 and doc["vehicle"] == "auv1" and doc["mission_started"]
+        assert doc["state"] == telemetry_record("auv1", 0, rec, doc["state"]["wall_time_s"])
+        assert doc["state"]["t_s"] == 0.02 and doc["state"]["wall_time_s"] < doc["wall_time_s"]
+        assert doc["counters"] == {"loop": {"ticks": 2}}
+        # the daemon's config, then this link's section last
+        assert list(doc["config"]) == ["file", "zenoh"]
+        assert doc["config"]["zenoh"] == {"mode": "client", "connect": ["tcp/127.0.0.1:7447"], "listen": [],
+                                          "lease_s": 2.0, "telemetry_rate_hz": 10.0, "commands": False}
+        assert t.counters()["status_queries"] == 3
+    finally:
+        t.close()
+
+
+def test_a_loop_that_stops_ticking_gets_status_queries_an_error_not_a_hang(tmp_path):
+    cfg = DaemonConfig(daemon_config(tmp_path, 14551))
+    ep = _FakeEndpoint()
+    t = ZenohTransport(cfg, ep)
+    try:
+        t.on_tick(TickRecord(0.05, 5.0, 4.5, None, 0, 0, None, 0.01, 0.0))
+        old, young = _Query("auv/auv1/depth/status"), _Query("auv/auv1/depth/status")
+        t._on_status(old)
+        t._on_status(young)
+        q, _ = t._status_q[0]
+        t._status_q[0] = (q, time.monotonic() - t.status_wait_s - 0.1)   # it came a while ago
+        t._expire_status()                       # the publisher thread
+        (ok, _, doc), = old.replies
+        assert not ok and doc["kind"] == "error" and doc["schema"] == 1 and old.dropped == 1
+        assert "control loop did not answer" in doc["reason"] and "last tick was" in doc["reason"]
+        assert not young.replies and ep.status_calls == 0
+        # Full queue: refused at once.  Stopping: refused at once, and the waiting one answered.
+        for _ in range(STATUS_QUEUE - 1):
+            t._on_status(_Query("auv/auv1/depth/status"))
+        t._on_status(extra := _Query("auv/auv1/depth/status"))
+        (ok, _, doc), = extra.replies
+        assert not ok and "too many status queries" in doc["reason"]
+        t._stopping.set()
+        t._shutdown()
+        (ok, _, doc), = young.replies
+        assert not ok and doc["reason"] == "the daemon is stopping" and young.dropped == 1
+        assert ep.status_calls == 0
+    finally:
+        t.close()
+
+
+def test_commands_reach_the_daemon_only_in_the_loop_thread(tmp_path):
+    cfg = DaemonConfig(daemon_config(tmp_path, 14551))
+    ep = _FakeEndpoint()
+    t = ZenohTransport(cfg, ep)
+    try:
+        q = _Query("auv/auv1/depth/cmd/setpoint", b'{"depth_m": 6}')
+        t._on_command(q)
+        assert ep.commands == [] and not q.replies          # checked and queued, nothing applied
+        t.service(2.5)
+        assert ep.commands == [("setpoint", {"depth_m": 6.0}, 2.5)]
+        (qq, ok, doc), = t._replies
+        assert qq is q and ok
+        assert doc == {"schema": 1, "kind": "command_reply", "vehicle": "auv1", "command": "setpoint",
+                       "accepted": True, "reason": "ok", "setpoint_m": 4.0, "requested_m": 6.0}
+        assert list(doc) == ["schema", "kind", "vehicle", "command", "accepted", "reason", "setpoint_m",
+                             "requested_m"]
+        assert t.counters()["commands_applied"] == 1
+    finally:
+        t.close()
