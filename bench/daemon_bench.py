@@ -15,10 +15,10 @@ import tempfile
 import time
 from pathlib import Path
 
+from bridge.common.mavlink_codec import connect, override_channels, pwm_pct_to_us
 from bridge.daemon import Daemon
 from bridge.daemon_config import DaemonConfig
 from bridge.depth import DepthSample
-from bridge.mavlink_link import connect, override_channels, pwm_pct_to_us
 from controller.complementary import ComplementaryController
 from sim import sitl
 

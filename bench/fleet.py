@@ -212,7 +212,7 @@ class StatusClient:
 
     def __init__(self, zport: int):
         import zenoh
-        from bridge.zenoh_config import _get, session_config
+        from bridge.common.zenoh_config import _get, session_config
         zc = session_config(mode="client", connect=[f"tcp/127.0.0.1:{zport}"])
         assert _get(zc, "scouting/multicast/enabled") is False and _get(zc, "scouting/gossip/enabled") is False
         self.s = zenoh.open(zc)

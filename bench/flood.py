@@ -15,11 +15,11 @@ import tempfile
 import time
 from pathlib import Path
 
-from bridge.clock import Clock
+from bridge.common.clock import Clock
+from bridge.common.mavlink_codec import connect, mavlink
 from bridge.daemon_config import DaemonConfig
 from bridge.depth import DepthValidator
-from bridge.mavlink_link import connect, mavlink
-from bridge.mavlink_node import MavlinkNode
+from bridge.transports.mavlink import MavlinkNode
 from sim import sitl
 
 BATCH = 2000           # datagrams per pass: well inside the socket buffer

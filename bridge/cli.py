@@ -7,9 +7,7 @@ import math
 import os
 import sys
 
-from .config import ConfigError, OptionError
-from .instance_lock import AlreadyRunning
-from .mavlink_link import EndpointError
+from .common.errors import AlreadyRunning, ConfigError, EndpointError, OptionError
 
 EXIT_CONFIG = 2
 EXIT_ENDPOINT = 3
@@ -46,7 +44,7 @@ def cmd_run(args) -> int:
 def cmd_check(args) -> int:
     cfg = checked_config(args)
     if cfg.can_map is not None:                 # the CAN bus: opened (handshake included) and closed again
-        from .can_db import bus_config, open_bus
+        from .common.can_bus import bus_config, open_bus
         open_bus(bus_config(cfg["can"]), cfg["can"]["open_timeout_s"]).shutdown()
     print(f"{args.config}: ok ({cfg.controller.allocation}, {cfg.controller.rate_hz:g} Hz, "
           f"depth from {cfg['depth']['source']}, setpoint {cfg['setpoint']['source']})")
@@ -57,7 +55,7 @@ def cmd_init(args) -> int:
     """Copy the shipped data (CONFIG_DIR) into a folder for editing; no file is overwritten without --force."""
     import shutil
     from pathlib import Path
-    from .config import CONFIG_DIR, shipped_files
+    from .common.config import CONFIG_DIR, shipped_files
     dest = Path(args.dir)
     files = shipped_files()
     if dest.exists() and not dest.is_dir():

@@ -23,31 +23,20 @@ from array import array
 from dataclasses import replace
 
 from controller import make_controller
-from .clock import Clock
-from .config import ConfigError, controller_params
+from .common.clock import Clock
+from .common.config import controller_params
+from .common.dbc import FAILSAFE_CODES
+from .common.errors import ConfigError
+from .common.mavlink_codec import mavlink
+from .common.ratelog import RateGate
 from .daemon_config import DaemonConfig
 from .depth import DepthValidator
 from .instance_lock import InstanceLock, vehicle_key
-from .failsafe import FAILSAFE_CODES, HOLD, Failsafes
-from .mavlink_link import mavlink
-from .mavlink_node import MavlinkNode
+from .failsafe import HOLD, Failsafes
 from .params import BY_NAME, PARAMS, from_wire, to_wire
-from .ratelog import RateGate
 from .sd_notify import Supervision, status_line
 from .setpoint import Setpoint
-from .transports import CommandResult, TickRecord, Transport
-
-
-def build_extra_transports(cfg, daemon) -> list:
-    """The transports beyond MAVLink that the config asks for (CAN, Zenoh)."""
-    out = []
-    if cfg["depth"]["source"] == "CAN" or cfg["outputs"]["actuators"] == "can":
-        from .can_transport import CanTransport
-        out.append(CanTransport(cfg, daemon.validator, daemon.clock.now, daemon.event))
-    if cfg["zenoh"]["enabled"]:
-        from .zenoh_transport import ZenohTransport
-        out.append(ZenohTransport(cfg, daemon))
-    return out
+from .transports import CommandResult, TickRecord, Transport, build_transports
 
 log = logging.getLogger("depth-bridge")
 
@@ -143,11 +132,11 @@ class Daemon:
         # mission time runs as fast as the ticks and the autopilot's heartbeat
         # keeps wall time: there it is wall time (times the speedup).
         self.hb_clock = Clock(speedup) if lockstep else self.clock
-        self.transports = []
-        self.node = None
-        if cfg["mavlink"]["endpoint"]:
-            self.node = MavlinkNode(cfg, self.validator, self.clock.now, lockstep=lockstep,
-                                    heartbeat_stamp=self.hb_clock.now, from_monotonic=self.clock.from_monotonic)
+        self.transports = build_transports(cfg, self)        # the BACKENDS the config uses, in order
+        # The MAVLink node (bridge/transports/mavlink.py), if any, also carries the daemon's
+        # parameters, heartbeat and the autopilot's state: its hooks are the daemon's.
+        self.node = next((t for t in self.transports if t.name == "mavlink"), None)
+        if self.node is not None:
             self.node.on_param_list = self.param_list
             self.node.on_param_set = self.param_set
             self.node.on_setpoint = self.external_setpoint
@@ -155,8 +144,6 @@ class Daemon:
             self.node.on_autopilot_text = self._on_autopilot_text
             self.node.on_start_failed = lambda reason: self.event("start_refused", reason, "critical")
             self.node.on_pilot_override = self._on_pilot_override
-            self.transports.append(self.node)
-        self.transports += build_extra_transports(cfg, self)
         log_dir = log_dir if log_dir is not None else cfg["log"]["dir"]
         self.flightlog = None
         if log_dir:
@@ -305,7 +292,7 @@ class Daemon:
 
     # -- shore: commands and status (called by a shore link in the loop thread) -------------
     def shore_command(self, name: str, args: dict, t_s: float, origin: str = "zenoh") -> CommandResult:
-        """A command from shore, its form already checked by the link (bridge.zenoh_config.parse_command):
+        """A command from shore, its form already checked by the link (bridge.common.zenoh_config.parse_command):
         ``setpoint`` {"depth_m": z} (refused above the surface or deeper than [failsafe] max_depth_m),
         ``hold`` (the current valid sample's depth; refused without one), ``resume`` (the configured
         [setpoint] depth_m).  What passes goes through ``external_setpoint``, which applies the

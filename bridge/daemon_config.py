@@ -8,9 +8,11 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from .config import (ACTUATORS, CONFIG_DIR, CONTROLLER, ConfigError, Key, OptionError, Section, check_design,
-                     file_kind, load_toml, validate)
+from .common.config import ACTUATORS, CONFIG_DIR, CONTROLLER, Key, Section, check_design, file_kind, load_toml, validate
+from .common.dbc import CAN
+from .common.errors import ConfigError, EndpointError, OptionError, SigningKeyError
 from .failsafe import ACTIONS, FailsafeConfig
+from .transports import BACKENDS
 
 DEPTH_SOURCES = ("SCALED_PRESSURE2", "GLOBAL_POSITION_INT", "VFR_HUD", "CAN")
 ACTUATOR_SINKS = ("mavlink", "can")
@@ -91,47 +93,6 @@ THRUSTERS = Section("thrusters", (
 
 OUTPUTS = Section("outputs", (
     Key("actuators", str, "mavlink", choices=ACTUATOR_SINKS, doc="which bus carries the ballast and thruster commands"),
-))
-
-# The CAN bus and its database (bridge/can_db.py, bridge/can_transport.py).  The frame layout
-# lives in the DBC; these keys say which bus, and which frame and signal carries what.
-CAN = Section("can", (
-    Key("interface", str, "socketcand", doc="any python-can interface: socketcand, socketcan, pcan, kvaser, ..."),
-    Key("channel", str, "vcan0", doc="vcan0 / can0 for socketcan; the bus a socketcand server serves"),
-    Key("host", str, "127.0.0.1", doc="socketcand server (interface = socketcand)"),
-    Key("port", int, 29536, 1, 65535, doc="socketcand server port"),
-    Key("bitrate", int, 500000, 10000, 1000000,
-        doc="passed to interfaces that set it (socketcan and socketcand buses are configured outside)"),
-    Key("bus_options", dict, {}, doc="further can.Bus keyword arguments, passed through (e.g. {fd = false})"),
-    Key("open_timeout_s", float, 2.0, 0.1, 30.0,
-        doc="opening the bus (probe, handshake) gives up after this; at start a refusing hub is retried this long"),
-    Key("reconnect_min_s", float, 0.2, 0.01, 60.0, doc="first retry after the bus is lost; doubles up to max"),
-    Key("reconnect_max_s", float, 5.0, 0.1, 600.0),
-    Key("rx_queue", int, 4096, 16, 1_000_000, doc="frames buffered between the receive thread and the loop"),
-    Key("dbc_file", str, "auv.dbc", doc="the bus database, relative to this file's folder or config/"),
-    Key("counter_signal", str, "Counter", doc="the alive counter signal, in every frame used"),
-    Key("counter_resync_s", float, 1.0, 0.01, 60.0,
-        doc="after this long without a frame of an ID, its next counter value starts afresh"),
-    Key("depth_frame", str, "DEPTH", doc="frame carrying the depth (\"\": none)"),
-    Key("depth_signal", str, "Depth", doc="depth in m, or absolute pressure in Pa/hPa/mbar/kPa/bar (its DBC unit)"),
-    Key("depth_status_signal", str, "Status", doc="sensor status signal (\"\": none)"),
-    Key("depth_status_ok", int, 0, 0, 2**32, doc="the status value of a good sample"),
-    Key("ballast_frame", str, "BALLAST_CMD"),
-    Key("ballast_signal", str, "Ballast", doc="-1 eject, 0 stop, +1 inject"),
-    Key("thruster_frame", str, "THRUSTER_CMD"),
-    Key("thruster_signals", list, ["Bow", "Stern"], item_type=str, doc="one signed PWM % signal per vertical jet"),
-    Key("thruster_signs", list, [1, 1], -1, 1, item_type=int,
-        doc="per jet: +1 if a positive value pushes down, -1 if it pushes up"),
-    Key("status_frame", str, "VEHICLE_STATUS", doc="the vehicle's status: its liveness (\"\": none)"),
-    Key("status_tank_signal", str, "TankWater", doc="\"\": none"),
-    Key("status_ballast_signal", str, "Ballast", doc="\"\": none"),
-    Key("status_thruster_signals", list, ["Bow", "Stern"], item_type=str),
-    Key("status_timeout_signal", str, "TimedOut", doc="1: jets neutral, commands timed out (\"\": none)"),
-    Key("heartbeat_frame", str, "BRIDGE_HEARTBEAT", doc="the daemon's heartbeat and state (\"\": none)"),
-    Key("heartbeat_period_s", float, 1.0, 0.0, 60.0, doc="mission seconds between heartbeats (0: every tick)"),
-    Key("heartbeat_state_signal", str, "State", doc="0 boot, 1 active, 2 failsafe, 3 stopped (\"\": none)"),
-    Key("heartbeat_failsafe_signal", str, "Failsafe", doc="0 none, 1 warn, 2 neutral, 3 surface, 4 hold (\"\": none)"),
-    Key("heartbeat_setpoint_signal", str, "Setpoint", doc="depth setpoint in m (\"\": none)"),
 ))
 
 # Telemetry to shore and commands from shore (see the Zenoh issue).
@@ -258,7 +219,7 @@ class DaemonConfig:
         if r["setpoint"]["source"] == "zenoh" and not r["zenoh"]["enabled"]:
             raise ConfigError(f"{src}: [setpoint] source = \"zenoh\" needs [zenoh] enabled = true")
         if r["zenoh"]["enabled"]:
-            from .zenoh_config import check_daemon_zenoh
+            from .common.zenoh_config import check_daemon_zenoh
             check_daemon_zenoh(r, self.path)
         if not r["mavlink"]["endpoint"]:
             if r["depth"]["source"] != "CAN":
@@ -270,7 +231,7 @@ class DaemonConfig:
             if r["setpoint"]["source"] == "mavlink" and not r["mavlink"]["endpoint"]:
                 raise ConfigError(f"{src}: [setpoint] source = \"mavlink\" needs a MAVLink link")
         self.can_map = None
-        if r["depth"]["source"] == "CAN" or r["outputs"]["actuators"] == "can":
+        if BACKENDS["can"].used(r):
             self.can_map = check_can(r, src)
         f = r["failsafe"]
         self.failsafe = FailsafeConfig(
@@ -287,7 +248,7 @@ class DaemonConfig:
 
 def check_can(r: dict, src: str):
     """The [can] section and its DBC, checked at load: the CanMap, or ConfigError naming the key."""
-    from .can_db import CanMap
+    from .common.dbc import CanMap, resolve_dbc
     c = r["can"]
     where = f"{src}: [can] "
     if c["reconnect_min_s"] > c["reconnect_max_s"]:
@@ -306,7 +267,6 @@ def check_can(r: dict, src: str):
     # A device or a FIFO named as the DBC would be read for ever or block (cantools opens it
     # as a file): refused from its stat, before it is opened.  What else is wrong with the
     # path (missing, a directory) load_database says.
-    from .can_db import resolve_dbc
     dbc = resolve_dbc(c["dbc_file"], src)
     try:
         mode = os.stat(dbc).st_mode
@@ -329,7 +289,7 @@ def endpoint_problem(endpoint: str) -> str | None:
     """What is wrong with an endpoint's form, or None.
 
     Only the form: whether the host resolves and a udpin port is free is the
-    machine's state, not the file's, and mavlink_link.check_endpoint asks
+    machine's state, not the file's, and mavlink_codec.check_endpoint asks
     (check_run calls it, as connecting does).
     """
     kind = endpoint.split(":", 1)[0]
@@ -463,7 +423,7 @@ def check_run(cfg: DaemonConfig, *, lockstep: bool = False, log_dir: str | None 
     m = cfg["mavlink"]
     if not m["endpoint"]:
         return                           # no MAVLink node: no key is read and no MAVLink socket opened
-    from .mavlink_link import EndpointError, SigningKeyError, check_endpoint, load_signing_key
+    from .common.mavlink_codec import check_endpoint, load_signing_key
     if m["signing_key_file"]:
         try:
             load_signing_key(m["signing_key_file"])

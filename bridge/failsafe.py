@@ -26,8 +26,8 @@ CAUSES = ("depth_stale", "depth_over_max", "heartbeat_lost", "depth_frozen")
 VEHICLE_CAUSES = ("vehicle_disarmed", "vehicle_mode", "pilot_override")
 SOURCE_CAUSES = ("depth_source_suspect",)
 ALL_CAUSES = CAUSES + VEHICLE_CAUSES + SOURCE_CAUSES
-# The action in force as a number: the trace's failsafe column and the CAN heartbeat's signal.
-FAILSAFE_CODES = {None: 0, "warn": 1, "neutral": 2, "surface": 3, HOLD: 4}
+# The action in force as a number (the trace's failsafe column, the CAN heartbeat's signal):
+# bridge/common/dbc.py's FAILSAFE_CODES.
 _NONE: tuple = ()
 
 

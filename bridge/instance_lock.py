@@ -20,16 +20,14 @@ import os
 import tempfile
 from pathlib import Path
 
+from .common.errors import AlreadyRunning
+
 try:
     import fcntl
 except ImportError:                   # not POSIX: no lock (the daemon targets Linux)
     fcntl = None
 
 LOCK_DIRS = ("/run/lock",)
-
-
-class AlreadyRunning(RuntimeError):
-    """Another daemon holds the lock of this vehicle."""
 
 
 def vehicle_key(cfg) -> str:

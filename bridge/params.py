@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from controller.design import ALLOCATIONS
-from .config import Key
+from .common.config import Key
 from .daemon_config import SCHEMA
 
 _SECTIONS = {s.name: s for s in SCHEMA}

@@ -7,7 +7,8 @@ import math
 from pathlib import Path
 
 from controller.profiles import PiecewiseLinear, constant, paper_profile
-from .config import ConfigError, read_regular_file
+from .common.config import read_regular_file
+from .common.errors import ConfigError
 
 
 def load_profile_csv(path: Path, where: str = "") -> PiecewiseLinear:

@@ -25,8 +25,8 @@ import sys
 import time
 from pathlib import Path
 
-from .config import ConfigError
-from .zenoh_config import COMMANDS, DEFAULT_ROUTER, session_config, vehicle_of
+from .common.errors import ConfigError, SessionError
+from .common.zenoh_config import COMMANDS, DEFAULT_ROUTER, session_config, vehicle_of
 
 EXIT_REFUSED, EXIT_USAGE, EXIT_SESSION, EXIT_NO_ANSWER = 1, 2, 3, 4
 RING_TELEMETRY, RING_EVENTS, RING_ALIVE = 4096, 1024, 256
@@ -79,10 +79,6 @@ def _why_no_session(listen: list[str] | None, user: str | None) -> str:
     if listen:
         return "the listen endpoints could not be opened"
     return "nothing listening there, or the credentials were refused" if user else "nothing listening there"
-
-
-class SessionError(RuntimeError):
-    pass
 
 
 # --- the live view ------------------------------------------------------------------------
@@ -379,7 +375,7 @@ def load_recording(path: str) -> dict[str, dict[str, list]]:
 
 
 def cmd_plot(args) -> int:
-    from .plotting import plot_panels
+    from .common.plotting import plot_panels
     runs = load_recording(args.recording)
     if not runs:
         print(f"depth-watch: no telemetry in {args.recording}", file=sys.stderr)

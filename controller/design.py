@@ -103,7 +103,7 @@ class ControllerParams:
     values, config section, and (``paper=``) the values that leave the
     paper's controller as it is.  The defaults are the paper's controller,
     exactly.  The checks (``check_options``), ``is_paper`` and the config
-    keys of ``[controller]`` and ``[actuators]`` (bridge/config.py) are made
+    keys of ``[controller]`` and ``[actuators]`` (bridge/common/config.py) are made
     from these declarations (``OPTIONS``).  What each option beyond the
     paper does is said by the part that implements it (controller/parts/).
     """

@@ -8,7 +8,7 @@ those declarations:
   the allowed choices, the range, and what an option needs of another;
 * ``ControllerParams.is_paper``: an option with ``paper=`` values selects
   something beyond the paper's controller whenever it is outside them;
-* the config keys of ``[controller]`` and ``[actuators]`` (bridge/config.py
+* the config keys of ``[controller]`` and ``[actuators]`` (bridge/common/config.py
   makes one ``Key`` per option, with this type, range, choices and doc),
   and the mapping of a checked config back to ``ControllerParams``.
 

@@ -27,10 +27,11 @@ from _harness import main  # noqa: E402
 import atheris  # noqa: E402
 
 with atheris.instrument_imports(include=["bridge"]):
-    from bridge.can_db import BadFrame, RxChecker
-    from bridge.can_transport import CanTransport
+    from bridge.common.dbc import RxChecker
+    from bridge.common.errors import BadFrame
     from bridge.daemon_config import DaemonConfig
     from bridge.depth import DepthValidator
+    from bridge.transports.can import CanTransport
 import can  # noqa: E402
 
 from sim import sitl  # noqa: E402

@@ -1,4 +1,4 @@
-"""atheris: the daemon's MAVLink receive path (bridge.mavlink_node.MavlinkNode._drain) on arbitrary datagrams.
+"""atheris: the daemon's MAVLink receive path (bridge.transports.mavlink.MavlinkNode._drain) on arbitrary datagrams.
 
 Each input is up to four UDP datagrams, handed to the node's autopilot link
 in place of its socket's ``recv``, then drained as the loop does.  An
@@ -25,11 +25,11 @@ from _harness import main  # noqa: E402
 import atheris  # noqa: E402
 
 with atheris.instrument_imports(include=["bridge"]):
+    from bridge.common.mavlink_codec import depth_to_pressure_hpa, mavlink
     from bridge.daemon_config import DaemonConfig
     from bridge.depth import DepthValidator
-    from bridge.mavlink_link import depth_to_pressure_hpa, mavlink
-    from bridge.mavlink_node import HANDLED, MavlinkNode
     from bridge.params import BY_NAME, PARAMS, from_wire, to_wire
+    from bridge.transports.mavlink import HANDLED, MavlinkNode
 from sim import sitl  # noqa: E402
 
 MIN_M, MAX_M = -1.0, 300.0

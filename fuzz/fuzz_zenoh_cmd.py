@@ -2,7 +2,7 @@
 
 Each input is a command name (one of setpoint/hold/resume, another word,
 or a wildcard) and a payload of arbitrary bytes.  It goes to
-``bridge.zenoh_config.parse_command`` directly, and as a query to
+``bridge.common.zenoh_config.parse_command`` directly, and as a query to
 ``ZenohTransport._on_command`` (Zenoh's thread) followed by ``service``
 (the loop thread), with a stand-in shore endpoint whose policy is the
 Daemon's own ``shore_command`` and ``external_setpoint``.  No session is
@@ -28,13 +28,14 @@ from _harness import ROOT, main  # noqa: E402
 import atheris  # noqa: E402
 
 with atheris.instrument_imports(include=["bridge"]):
+    from bridge.common.errors import CommandError
+    from bridge.common.ratelog import RateGate
+    from bridge.common.zenoh_config import COMMANDS, parse_command
     from bridge.daemon import SETPOINT_EVENT_S, Daemon
     from bridge.daemon_config import DaemonConfig
     from bridge.depth import DepthValidator
-    from bridge.ratelog import RateGate
     from bridge.setpoint import Setpoint
-    from bridge.zenoh_config import COMMANDS, CommandError, parse_command
-    from bridge.zenoh_transport import ZenohTransport
+    from bridge.transports.zenoh import ZenohTransport
 from sim import sitl  # noqa: E402
 
 NAMES = list(COMMANDS) + ["*", "**", "dive", "Setpoint", ""]

@@ -11,7 +11,7 @@ a mode change), as pymavlink message objects, for the caller to put on the link.
 ``build`` makes a stream message from the state at a given time.  The parameter
 table it boots with is sim/autopilot_params.py's.  sim/vehicle.py wires it to the
 link and to the heave plant; the facts both ends share are in
-bridge/autopilot_protocol.py.
+bridge/common/ardusub.py.
 
 What is modelled, each fact from ArduPilot's source (file: function):
 
@@ -85,8 +85,8 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-from bridge import autopilot_protocol as ap
-from bridge.mavlink_link import depth_to_pressure_hpa, mavlink
+from bridge.common import ardusub as ap
+from bridge.common.mavlink_codec import depth_to_pressure_hpa, mavlink
 
 from .autopilot_params import INT16, sub_params
 from .autopilot_params import to_type as _to_type

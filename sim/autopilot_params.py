@@ -6,7 +6,7 @@ the baro calibration (which instances exist, where the depth sensor is), the
 relays and servo functions, and the stream-rate parameters.  ``to_type`` stores a
 value as AP_Param does for its type.  The autopilot (sim/autopilot.py) reads and
 writes the table over MAVLink; the names and defaults come from
-bridge/autopilot_protocol.py.
+bridge/common/ardusub.py.
 """
 from __future__ import annotations
 
@@ -14,8 +14,8 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-from bridge import autopilot_protocol as ap
-from bridge.mavlink_link import mavlink as M
+from bridge.common import ardusub as ap
+from bridge.common.mavlink_codec import mavlink as M
 
 INT8, INT16, REAL32 = M.MAV_PARAM_TYPE_INT8, M.MAV_PARAM_TYPE_INT16, M.MAV_PARAM_TYPE_REAL32
 _INT_RANGE = {INT8: (-128, 127), INT16: (-32768, 32767)}

@@ -7,7 +7,7 @@ import sys
 import time
 from pathlib import Path
 
-from bridge.config import ConfigError
+from bridge.common.errors import ConfigError
 
 
 def _fmt_table(rows: dict[str, dict[str, float]]) -> str:

@@ -1,8 +1,8 @@
-"""PNG panels in the manner of the paper's Figs. 6-13 (drawn by bridge/plotting.py), for the
+"""PNG panels in the manner of the paper's Figs. 6-13 (drawn by bridge/common/plotting.py), for the
 scenarios and the study alike."""
 from __future__ import annotations
 
-from bridge.plotting import plot_panels
+from bridge.common.plotting import plot_panels
 
 
 def plot_runs(results, path, title: str | None = None) -> None:

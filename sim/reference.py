@@ -1,7 +1,7 @@
 """The generated reference pages: every config key, and the MAVLink parameter table.
 
 Both pages are written from the schema objects (``Section``/``Key`` in
-bridge/config.py, the daemon's sections in bridge/daemon_config.py, the
+bridge/common/config.py, the daemon's sections in bridge/daemon_config.py, the
 vehicle file's in sim/vehicle_config.py) and from bridge/params.py, so a key
 or parameter added there reaches the docs by running
 
@@ -17,7 +17,7 @@ import sys
 from pathlib import Path
 from typing import Any, Iterable
 
-from bridge.config import REQUIRED, Key, Section
+from bridge.common.config import REQUIRED, Key, Section
 
 REFRESH_COMMAND = "python -m sim.reference --write docs"
 CONFIG_REFERENCE = "config-reference.md"
@@ -136,7 +136,7 @@ def config_reference() -> str:
     shared = [s for s in vehicle if s.name in daemon_names]
     shared_names = {s.name for s in shared}
     lines = _header("Configuration reference", [
-        "Every section and key of the two TOML files, as the config checker (bridge/config.py) holds them.",
+        "Every section and key of the two TOML files, as the config checker (bridge/common/config.py) holds them.",
         "A key left out takes its default; a value of the wrong type, outside its range or not among its",
         "choices, an unknown key and an unknown section are refused at start with the file, the key and",
         "what is allowed. Ranges are inclusive. A number may be written as a TOML integer or float.",

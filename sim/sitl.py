@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bridge.config import CONFIG_DIR
+from bridge.common.config import CONFIG_DIR
 
 DEFAULT_BRIDGE_FILE = CONFIG_DIR / "bridge.toml"
 

@@ -14,7 +14,7 @@ lockstep.  Its parts, each in a module of its own:
 * sim/vehicle_trace.py: the output files (--trace, --send-log, --json);
 * sim/vehicle_cli.py: the command line, ``depth-sim vehicle``.
 
-Everything is encoded with ``bridge.mavlink_link``, the codec the daemon uses.
+Everything is encoded with ``bridge.common.mavlink_codec``, the codec the daemon uses.
 
 Out go the HEARTBEAT (1 s, and at once after a mode change), the autopilot's answers
 (COMMAND_ACK, STATUSTEXT, PARAM_VALUE, ...) and the stream messages of
@@ -65,10 +65,10 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
-from bridge.clock import Clock
-from bridge.config import ConfigError
-from bridge.mavlink_link import (EndpointError, SigningKeyError, connect, is_datagram, link_fd, load_signing_key,
-                                 recv_datagram, relays_to_ballast, servo_us_to_ballast, setup_signing)
+from bridge.common.clock import Clock
+from bridge.common.errors import ConfigError, EndpointError, SigningKeyError
+from bridge.common.mavlink_codec import (connect, is_datagram, link_fd, load_signing_key, recv_datagram,
+                                         relays_to_ballast, servo_us_to_ballast, setup_signing)
 from .autopilot import DEPTH_MESSAGES, HANDLED_TYPES, Autopilot, DepthReading
 from .plant import HeavePlant, PlantState, VehicleParams
 from .sensor_link import DepthLink, DepthSensor, Fault, FaultSchedule
@@ -78,7 +78,7 @@ from .vehicle_trace import OutputError, SendLog, VehicleTrace, check_summary_pat
 log = logging.getLogger("depth-sim.vehicle")
 
 HEARTBEAT_PERIOD_S = 1.0          # lockstep: wall-clock heartbeat period
-# MAVLink 2 signing on: besides the commands bridge.mavlink_link always refuses unsigned,
+# MAVLink 2 signing on: besides the commands bridge.common.mavlink_codec always refuses unsigned,
 # these change what the vehicle does and are refused unsigned too.
 SIGNED_ONLY = frozenset({"SET_MODE", "REQUEST_DATA_STREAM"})
 

@@ -1,6 +1,6 @@
 """The simulated vehicle on CAN: depth and status frames out, ballast and thruster commands in.
 
-``VehicleCan`` speaks the daemon's codec (bridge.can_db) and mapping (a [can]
+``VehicleCan`` speaks the daemon's codec (bridge.common.dbc) and mapping (a [can]
 section, the daemon's own file will do) over a python-can bus, optionally hosting
 the socketcand hub (sim/can_hub.py) in the same process.  It talks to the vehicle
 it is part of through ``CanHost`` only: a frame arrived (``wake``), a ballast
@@ -17,8 +17,7 @@ import math
 from dataclasses import dataclass
 from typing import Protocol
 
-from bridge.config import ConfigError
-from bridge.mavlink_link import EndpointError
+from bridge.common.errors import ConfigError, EndpointError
 
 log = logging.getLogger("depth-sim.vehicle")
 
@@ -49,7 +48,7 @@ class CanOptions:
 
 
 class VehicleCan:
-    """The vehicle on CAN, with the daemon's codec (bridge.can_db) and mapping ([can] section).
+    """The vehicle on CAN, with the daemon's codec (bridge.common.dbc) and mapping ([can] section).
 
     Sends the depth frame (with the sensor's samples, faults included; a NaN
     sample goes out with a FAULT status) and the vehicle status (at the sensor
@@ -67,9 +66,9 @@ class VehicleCan:
     """
 
     def __init__(self, host: CanHost, opt: CanOptions, water: tuple[float, float, float]):
-        from bridge.can_db import CanMap, Encoder, RxChecker, bus_config
-        from bridge.config import load_toml, validate
-        from bridge.daemon_config import CAN
+        from bridge.common.can_bus import bus_config
+        from bridge.common.config import load_toml, validate
+        from bridge.common.dbc import CAN, CanMap, Encoder, RxChecker
         self.host, self.opt = host, opt
         self.surface_hpa, self.rho_kg_m3, self.g_m_s2 = water
         src = opt.config_path or "[can] defaults"
@@ -108,7 +107,7 @@ class VehicleCan:
         self.daemon_heartbeat: dict | None = None
 
     def open(self) -> None:
-        from bridge.can_db import CanLink
+        from bridge.common.can_bus import CanLink
         from .can_hub import CanHub
         if self.opt.hub_port is not None:
             try:
@@ -158,7 +157,7 @@ class VehicleCan:
         self.counts[role + "_sent"] += 1
 
     def send_depth(self, depth: float, nan: bool) -> None:
-        from bridge.can_db import clamp_to_signal
+        from bridge.common.dbc import clamp_to_signal
         spec = self.map.get("depth")
         sig = spec.signals["value"]
         vals = {}
@@ -179,7 +178,7 @@ class VehicleCan:
     def send_status(self, tank_kg: float, ballast_cmd: int, autopilot_pwm: float) -> None:
         """The vehicle status frame: the tank (kg), the ballast command in force, the jets
         (``autopilot_pwm``, percent down, is what the autopilot drives while CAN does not)."""
-        from bridge.can_db import clamp_to_signal
+        from bridge.common.dbc import clamp_to_signal
         spec = self.map.get("status")
         if spec is None or self.link is None:
             return
@@ -199,7 +198,7 @@ class VehicleCan:
 
     # -- receiving -------------------------------------------------------------------------
     def drain(self, now: float) -> None:
-        from bridge.can_db import BadFrame
+        from bridge.common.errors import BadFrame
         if self.link is None:
             return
         for _t, msg in self.link.drain(2048):

@@ -164,7 +164,7 @@ def tcp_port(text: str) -> int:
 
 def cmd_vehicle(args) -> int:
     """depth-sim vehicle: 0 on a clean stop, 2 on a bad config/option/output, 3 on a bad endpoint."""
-    from bridge.mavlink_link import EndpointError
+    from bridge.common.errors import EndpointError
 
     from .vehicle import SimVehicle, VehicleOptions
     from .vehicle_config import load_vehicle, with_sitl_overrides

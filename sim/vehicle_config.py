@@ -6,7 +6,8 @@ from typing import Any
 
 import tomllib
 
-from bridge.config import ACTUATORS, CONFIG_DIR, CONTROLLER, ConfigError, Key, Section, check_design, load, validate
+from bridge.common.config import ACTUATORS, CONFIG_DIR, CONTROLLER, Key, Section, check_design, load, validate
+from bridge.common.errors import ConfigError
 from .plant import TANK_MODELS, VehicleParams
 
 VEHICLE = Section("vehicle", (

@@ -20,13 +20,11 @@ import os
 from pathlib import Path
 from typing import Any
 
+from bridge.common.errors import OutputError
+
 log = logging.getLogger("depth-sim.vehicle")
 
 VEHICLE_TRACE_COLUMNS = ("t_s", "depth_m", "heave_m_s", "tank_kg", "pwm_cmd", "ballast_cmd")
-
-
-class OutputError(ValueError):
-    """An output file (--json, --trace) that cannot be written."""
 
 
 class VehicleTrace:

@@ -60,7 +60,7 @@ def procs(tmp_path):
 @pytest.fixture
 def mav_client():
     """Make pymavlink connections that are closed after the test."""
-    from bridge.mavlink_link import connect
+    from bridge.common.mavlink_codec import connect
     conns = []
 
     def make(endpoint, sysid=255, compid=190):

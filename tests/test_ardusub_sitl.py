@@ -13,11 +13,11 @@ import time
 import numpy as np
 import pytest
 
-from bridge.autopilot_protocol import SUB_MODES
-from bridge.config import CONFIG_DIR
+from bridge.common.ardusub import SUB_MODES
+from bridge.common.config import CONFIG_DIR
 from bridge.daemon_config import DaemonConfig
 from controller import make_controller
-from bridge.mavlink_link import mavlink
+from bridge.common.mavlink_codec import mavlink
 from sim import sitl
 from sim.demo import live_figures
 from sim.scenarios import SCENARIOS, run

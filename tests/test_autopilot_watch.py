@@ -1,11 +1,11 @@
-"""The daemon's view of an ArduSub autopilot (bridge/autopilot_watch.py): pure state machines."""
+"""The daemon's view of an ArduSub autopilot (bridge/transports/mavlink_autopilot.py): pure state machines."""
 import pytest
 
-from bridge.autopilot_protocol import SUB_MODES
-from bridge.autopilot_watch import AutopilotState, ChannelEcho, DepthSourceCheck, RateMeter, StartSequence, \
-    StreamRequest
+from bridge.common.ardusub import SUB_MODES
+from bridge.transports.mavlink_autopilot import (AutopilotState, ChannelEcho, DepthSourceCheck, RateMeter,
+                                                 StartSequence, StreamRequest)
+from bridge.common.mavlink_codec import mavlink
 from bridge.failsafe import FailsafeConfig, Failsafes
-from bridge.mavlink_link import mavlink
 
 ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED | mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 DISARMED = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED

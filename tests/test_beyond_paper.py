@@ -12,7 +12,8 @@ import math
 import numpy as np
 import pytest
 
-from bridge.config import ACTUATORS, CONTROLLER, ConfigError, check_design, validate
+from bridge.common.config import ACTUATORS, CONTROLLER, check_design, validate
+from bridge.common.errors import ConfigError
 from controller import make_controller
 from controller.composed import ComposedController
 from controller.complementary import ComplementaryController

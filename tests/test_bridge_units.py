@@ -4,14 +4,14 @@ from pathlib import Path
 
 import pytest
 
-from bridge.config import ConfigError
+from bridge.common.errors import ConfigError, EndpointError
 from bridge.daemon_config import DaemonConfig
 from bridge.depth import DepthValidator
 from bridge.failsafe import FailsafeConfig, Failsafes
-from bridge.mavlink_link import (EndpointError, ballast_to_relays, check_endpoint, depth_to_pressure_hpa,
-                                 depth_to_relative_alt_mm, override_channels, pressure_to_depth_m,
-                                 pwm_pct_to_us, relative_alt_to_depth_m, relays_to_ballast,
-                                 servo_us_to_ballast, us_to_pwm_pct)
+from bridge.common.mavlink_codec import (ballast_to_relays, check_endpoint, depth_to_pressure_hpa,
+                                         depth_to_relative_alt_mm, override_channels, pressure_to_depth_m,
+                                         pwm_pct_to_us, relative_alt_to_depth_m, relays_to_ballast, servo_us_to_ballast,
+                                         us_to_pwm_pct)
 from bridge.params import BY_NAME, PARAMS, from_wire, to_wire
 from bridge.setpoint import Setpoint, load_profile_csv
 from sim.sitl import write_config
@@ -253,7 +253,7 @@ def test_actuators_on_a_bus_that_is_not_configured_are_refused(tmp_path):
 def test_a_truncated_datagram_does_not_swallow_the_next():
     """Each UDP datagram is parsed on its own (pymavlink alone would carry the partial frame over)."""
     import socket as so
-    from bridge.mavlink_link import connect, recv_datagram
+    from bridge.common.mavlink_codec import connect, recv_datagram
     from sim.sitl import free_udp_port
     port = free_udp_port()
     rx = connect(f"udpin:127.0.0.1:{port}", 1, 1)
@@ -316,9 +316,9 @@ def test_lateness_order_stats_match_sorting_and_make_no_float_per_value():
 
 def test_depth_on_can_with_commands_on_mavlink_builds_and_decodes_only_what_it_handles(tmp_path, hub):
     """The MAVLink node's decode filter: the handled messages, plus the depth message only if depth is on MAVLink."""
+    from bridge.common.mavlink_codec import mavlink
     from bridge.daemon import Daemon
     from bridge.daemon_config import DaemonConfig
-    from bridge.mavlink_link import mavlink
     from sim import sitl
     port, cport = sitl.free_udp_port(), hub.port
     for source, has_depth in (("CAN", False), ("SCALED_PRESSURE2", True)):

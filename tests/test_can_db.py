@@ -1,13 +1,14 @@
-"""The CAN database and the frame checks (bridge/can_db.py): no sockets."""
+"""The CAN database and the frame checks (bridge/common/dbc.py): no sockets."""
 import math
 
 import can
 import cantools
 import pytest
 
-from bridge.can_db import BadFrame, CanMap, Encoder, RxChecker
-from bridge.config import CONFIG_DIR, ConfigError, validate
-from bridge.daemon_config import CAN, DaemonConfig
+from bridge.common.config import CONFIG_DIR, validate
+from bridge.common.dbc import CAN, CanMap, Encoder, RxChecker
+from bridge.common.errors import BadFrame, ConfigError
+from bridge.daemon_config import DaemonConfig
 from sim import sitl
 
 DBC = CONFIG_DIR / "auv.dbc"
@@ -121,7 +122,7 @@ def test_every_kind_of_bad_frame_is_refused_with_its_reason(cmap):
 
 
 def _pressure(cmap):
-    from bridge.can_db import FrameSpec
+    from bridge.common.dbc import FrameSpec
     m = cmap.db.get_message_by_name("PRESSURE")
     return FrameSpec("pressure", m, m.get_signal_by_name("Counter"))
 

@@ -9,7 +9,7 @@ import time
 import can
 import pytest
 
-import bridge.can_db  # noqa: F401  (quiets python-can's socketcand split-read warnings)
+import bridge.common.can_bus  # noqa: F401  (quiets python-can's socketcand split-read warnings)
 from sim import sitl
 from sim.can_hub import CanHub, check_loopback
 
@@ -300,9 +300,8 @@ def _listening(port):
 
 def test_recorded_with_can_logger_and_decoded_with_cantools(hub, buses, tmp_path):
     """Two clients plus python-can's own logger on one hub; the log decodes with the project's DBC."""
-    from bridge.can_db import CanMap, Encoder
-    from bridge.config import CONFIG_DIR, validate
-    from bridge.daemon_config import CAN
+    from bridge.common.config import CONFIG_DIR, validate
+    from bridge.common.dbc import CAN, CanMap, Encoder
     logf = tmp_path / "capture.log"
     lg = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "socketcand", "-c", "vcan0",
                            "--bus-kwargs", "host=127.0.0.1", f"port={hub.port}", "tcp_tune=True",

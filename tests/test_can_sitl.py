@@ -12,10 +12,9 @@ import can
 import numpy as np
 import pytest
 
-import bridge.can_db  # noqa: F401  (quiets python-can's socketcand split-read warnings)
-from bridge.can_db import CanMap, Encoder
-from bridge.config import validate
-from bridge.daemon_config import CAN
+import bridge.common.can_bus  # noqa: F401  (quiets python-can's socketcand split-read warnings)
+from bridge.common.config import validate
+from bridge.common.dbc import CAN, CanMap, Encoder
 from sim import sitl
 from sim.demo import fly, live_figures
 from sim.scenarios import SCENARIOS, run

@@ -1,4 +1,4 @@
-"""The daemon's CAN transport (bridge/can_transport.py) against a hub in this process.
+"""The daemon's CAN transport (bridge/transports/can.py) against a hub in this process.
 
 The test plays the vehicle with python-can's socketcand client, so it sees
 exactly what goes on the wire, and it calls ``service()`` as the loop does.
@@ -10,7 +10,9 @@ import time
 import can
 import pytest
 
-from bridge.can_db import CanBusError, CanLink, Encoder, open_bus
+from bridge.common.can_bus import CanLink, open_bus
+from bridge.common.dbc import Encoder
+from bridge.common.errors import CanBusError
 from bridge.daemon_config import DaemonConfig
 from bridge.depth import DepthValidator
 from bridge.transports import TickRecord
@@ -39,7 +41,7 @@ def make_cfg(tmp_path, port, name="can.toml", **over):
 @pytest.fixture
 def rig(tmp_path, hub):
     """(transport, validator, clock, vehicle bus, encoder, cfg) with the transport started."""
-    from bridge.can_transport import CanTransport
+    from bridge.transports.can import CanTransport
     cfg = make_cfg(tmp_path, hub.port)
     d = cfg["depth"]
     val = DepthValidator(d["min_m"], d["max_m"], d["max_rate_m_s"], d["timeout_s"])
@@ -187,7 +189,7 @@ def test_commands_and_heartbeat_on_the_wire(rig):
 
 
 def test_thruster_signs_and_pressure_depth(tmp_path, hub):
-    from bridge.can_transport import CanTransport
+    from bridge.transports.can import CanTransport
     cfg = make_cfg(tmp_path, hub.port, can={"thruster_signs": [1, -1], "depth_frame": "PRESSURE",
                                             "depth_signal": "Pressure"})
     val = DepthValidator(-1, 1000, 3, 1)
@@ -253,7 +255,7 @@ def test_hub_restart_reconnects_without_blocking_the_loop(rig, hub):
 
 
 def test_unreachable_hub_and_unknown_interface_fail_fast_with_one_line(tmp_path):
-    from bridge.can_transport import CanTransport
+    from bridge.transports.can import CanTransport
     port = sitl.free_tcp_port()
     cfg = make_cfg(tmp_path, port, can={"open_timeout_s": 0.5})
     t0 = time.monotonic()

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import pytest
 
-from bridge.config import ConfigError
+from bridge.common.errors import ConfigError
 from bridge.daemon_config import DaemonConfig, endpoint_problem
 from sim import sitl
 
@@ -226,7 +226,7 @@ def test_a_config_that_is_no_usable_file_is_refused_by_both(tmp_path, case):
 def test_a_dbc_that_is_a_device_is_refused_not_read_for_ever(tmp_path):
     if not os.path.exists("/dev/zero"):
         pytest.skip("no /dev/zero")
-    from bridge.config import CONFIG_DIR
+    from bridge.common.config import CONFIG_DIR
     cfg = sitl.write_config(tmp_path / "can.toml", base=CONFIG_DIR / "bridge-can.toml", can={"dbc_file": "/dev/zero"})
     c, r = check_and_run(cfg, cwd=tmp_path)
     words = [f"bad config: {cfg}: [can] dbc_file = '/dev/zero'", "is a character device, not a regular file"]

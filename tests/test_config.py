@@ -1,4 +1,4 @@
-"""Vehicle configuration: the schema checker (bridge.config) and load_vehicle (sim.vehicle_config).
+"""Vehicle configuration: the schema checker (bridge.common.config) and load_vehicle (sim.vehicle_config).
 
 A bad file must be refused with a ConfigError naming the file, the key,
 the value and what is allowed.  Bad files are made from the shipped
@@ -15,7 +15,8 @@ from pathlib import Path
 
 import pytest
 
-from bridge.config import ConfigError, Key, Section, validate
+from bridge.common.config import Key, Section, validate
+from bridge.common.errors import ConfigError
 from sim.vehicle_config import DEFAULT_VEHICLE_FILE, load_vehicle
 
 from sim.sitl import dump_toml  # noqa: E402

@@ -10,7 +10,7 @@ import time
 import numpy as np
 import pytest
 
-from bridge.mavlink_link import depth_to_pressure_hpa, mavlink, us_to_pwm_pct
+from bridge.common.mavlink_codec import depth_to_pressure_hpa, mavlink, us_to_pwm_pct
 from bridge.params import PARAMS
 from sim import sitl
 from sim.demo import fly, live_figures

@@ -495,7 +495,7 @@ def test_every_parameter_is_one_config_key_made_from_its_declaration():
     and a checked config maps back to the same ControllerParams."""
     import dataclasses
 
-    from bridge.config import ACTUATORS, CONTROLLER, controller_params, validate
+    from bridge.common.config import ACTUATORS, CONTROLLER, controller_params, validate
     from controller.design import OPTIONS
     keys = {k.name: (sec.name, k) for sec in (CONTROLLER, ACTUATORS) for k in sec.keys}
     assert sorted(keys) == sorted(f.name for f in dataclasses.fields(ControllerParams))

@@ -28,11 +28,10 @@ from pathlib import Path
 
 import pytest
 
-from bridge import flightlog as flightlog_mod
-from bridge import logfile, trace as trace_mod
+from bridge import flightlog as flightlog_mod, logfile, trace as trace_mod
+from bridge.common.mavlink_codec import mavlink
 from bridge.flightlog import FlightLog
 from bridge.logfile import FAILED, RESUMED, LogStream
-from bridge.mavlink_link import mavlink
 from bridge.trace import TraceWriter
 from bridge.transports import TickRecord
 from sim import sitl

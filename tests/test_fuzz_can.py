@@ -1,8 +1,8 @@
 """Bad CAN input never raises, never reaches the controller or the jets, and is counted by name.
 
 Property-based (hypothesis) over what arrives on the bus, checked by the
-frame checker both ends use (bridge.can_db.RxChecker) and by the daemon's
-CAN transport (bridge.can_transport.CanTransport.service): unknown and
+frame checker both ends use (bridge.common.dbc.RxChecker) and by the daemon's
+CAN transport (bridge.transports.can.CanTransport.service): unknown and
 extended IDs, every DLC, random payloads, mutated valid frames, signals
 outside the DBC's ranges, error and remote frames, counter faults (lost,
 repeated, stale, frozen) and floods.  The frames and ranges are read from
@@ -20,9 +20,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from bridge.can_db import BadFrame, CanMap, Encoder, RxChecker, clamp_to_signal
-from bridge.config import CONFIG_DIR, validate
-from bridge.daemon_config import CAN, DaemonConfig
+from bridge.common.config import CONFIG_DIR, validate
+from bridge.common.dbc import CAN, CanMap, Encoder, RxChecker, clamp_to_signal
+from bridge.common.errors import BadFrame
+from bridge.daemon_config import DaemonConfig
 from bridge.depth import DepthValidator
 from sim import sitl
 
@@ -34,7 +35,7 @@ FUZZ = dict(deadline=None, derandomize=True, suppress_health_check=[HealthCheck.
 REASONS = {"error_frame", "remote_frame", "unknown_id", "foreign_sender", "dlc", "decode", "range",
            "counter_repeat", "counter_stale"}
 ROLES = ("depth", "ballast", "thruster", "status", "heartbeat")
-# (rx roles, tx roles) of each end, as bridge/can_transport.py and sim/vehicle.py build their checkers.
+# (rx roles, tx roles) of each end, as bridge/transports/can.py and sim/vehicle_can.py build their checkers.
 PERSPECTIVES = {"daemon": (("status", "depth"), ("heartbeat", "ballast", "thruster")),
                 "vehicle": (("heartbeat", "ballast", "thruster"), ("status", "depth"))}
 DLCS = list(range(0, 9)) + [12, 16, 20, 24, 32, 48, 64]      # classic, and CAN FD lengths beyond 8
@@ -394,7 +395,7 @@ class Rig:
     through the link's queue as that thread would, and calls service() as the loop does."""
 
     def __init__(self, cfg):
-        from bridge.can_transport import CanTransport
+        from bridge.transports.can import CanTransport
         d = cfg["depth"]
         self.val = DepthValidator(d["min_m"], d["max_m"], d["max_rate_m_s"], d["timeout_s"])
         self.tr = CanTransport(cfg, self.val, time.monotonic)
@@ -472,7 +473,7 @@ def test_a_flood_is_bounded_per_tick_counted_and_logged_once_per_kind(can_cfg, c
     """20,000 frames, half of them junk, through a real (virtual) bus and the link's receive thread:
     the queue keeps the newest rx_queue frames, service() takes at most DRAIN_MAX a tick, and every
     kind of bad frame is logged once however many arrive."""
-    from bridge.can_transport import DRAIN_MAX
+    from bridge.transports.can import DRAIN_MAX
     rig = Rig(can_cfg)
     src = can.Bus(interface="virtual", channel=CHANNEL, receive_own_messages=False)
     n = 20_000

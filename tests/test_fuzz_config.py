@@ -30,7 +30,8 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from bridge import daemon_config as dc
-from bridge.config import CONFIG_DIR, REQUIRED, ConfigError, Key
+from bridge.common.config import CONFIG_DIR, REQUIRED, Key
+from bridge.common.errors import ConfigError
 from sim import sitl
 from sim import vehicle_config as vc
 

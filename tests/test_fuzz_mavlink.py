@@ -13,10 +13,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from bridge.common.mavlink_codec import connect, depth_to_pressure_hpa, mavlink
 from bridge.daemon_config import DaemonConfig
 from bridge.depth import DepthValidator
-from bridge.mavlink_link import connect, depth_to_pressure_hpa, mavlink
-from bridge.mavlink_node import MavlinkNode
+from bridge.transports.mavlink import MavlinkNode
 from sim import sitl
 
 N_EXAMPLES = 300          # per property; the README quotes the total
@@ -113,7 +113,7 @@ def test_wrong_system_and_mavlink1_are_refused(rig):
 
 
 def test_a_flood_is_bounded_per_pass(rig):
-    from bridge.mavlink_node import DRAIN_MAX
+    from bridge.transports.mavlink import DRAIN_MAX
     node, validator, raw, port, ap, _, clock = rig
     node.ap.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8 << 20)
     frame = valid_frame(ap, 5.0)

@@ -4,7 +4,7 @@ Property-based (hypothesis) over what a command query can carry: random
 bytes, non-UTF-8, malformed JSON, NaN/Infinity, huge numbers, wrong types,
 unknown and missing keys, deep nesting, over-long payloads, unknown command
 names and wildcard keys, out-of-range depths, and floods.  First the check
-itself (``bridge.zenoh_config.parse_command``), then the daemon's command
+itself (``bridge.common.zenoh_config.parse_command``), then the daemon's command
 path (``ZenohTransport._on_command`` in Zenoh's thread, ``service`` in the
 loop thread) with stand-in query objects and a stand-in shore endpoint
 whose policy is the Daemon's own ``shore_command`` and
@@ -19,13 +19,14 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from bridge.common.errors import CommandError
+from bridge.common.ratelog import RateGate
+from bridge.common.zenoh_config import COMMANDS, MAX_COMMAND_BYTES, parse_command
 from bridge.daemon import SETPOINT_EVENT_S, Daemon
 from bridge.daemon_config import DaemonConfig
 from bridge.depth import DepthValidator
 from bridge.setpoint import Setpoint
-from bridge.ratelog import RateGate
-from bridge.zenoh_config import COMMANDS, MAX_COMMAND_BYTES, CommandError, parse_command
-from bridge.zenoh_transport import COMMAND_QUEUE, ZenohTransport
+from bridge.transports.zenoh import COMMAND_QUEUE, ZenohTransport
 from tests.test_zenoh_helpers import CONFIG, daemon_config, loopback
 from tests.test_zenoh_security import SHORE_PW, commanded  # noqa: F401  (fixture)
 from tests.test_zenoh_helpers import zs  # noqa: F401  (fixture)

@@ -1,6 +1,6 @@
 """A hostile world: junk floods, strangers on the link, a second instance, clock steps, stalls.
 
-The link accepts only its peer (bridge/mavlink_link.py UdpPeer): a udpin link
+The link accepts only its peer (bridge/transports/mavlink_udp.py UdpPeer): a udpin link
 locks to the address the autopilot's valid heartbeat came from, a udpout
 socket is connected to its address, and everything else is counted and
 dropped unread.  Arrival times survive a step of the wall clock
@@ -20,12 +20,12 @@ import time
 
 import pytest
 
-from bridge import mavlink_link
-from bridge.clock import Clock
+from bridge.common.clock import Clock
+from bridge.common.mavlink_codec import connect, depth_to_pressure_hpa, mavlink
 from bridge.daemon_config import DaemonConfig
 from bridge.depth import DepthValidator
-from bridge.mavlink_link import connect, depth_to_pressure_hpa, mavlink
-from bridge.mavlink_node import MavlinkNode
+from bridge.transports import mavlink_udp
+from bridge.transports.mavlink import MavlinkNode
 from sim import sitl
 from tests.test_daemon_sitl import bridge_cfg, wait_exit
 
@@ -206,7 +206,7 @@ def test_a_wall_clock_step_between_arrival_and_read_does_not_age_the_sample(udpi
     send_depth(ap, 5.0, 1000)
     time.sleep(0.02)
     real = time.time
-    monkeypatch.setattr(mavlink_link.time, "time", lambda: real() + step_s)
+    monkeypatch.setattr(mavlink_udp.time, "time", lambda: real() + step_s)
     with caplog.at_level(logging.WARNING, logger="depth-bridge"):
         node.service(clock.now())
     age = clock.now() - validator.latest.t_s
@@ -417,7 +417,8 @@ def test_a_second_daemon_for_the_same_vehicle_is_refused_and_the_first_flies_on(
 
 
 def test_the_instance_lock_is_exclusive_names_its_holder_and_leaves_no_file(tmp_path):
-    from bridge.instance_lock import AlreadyRunning, InstanceLock
+    from bridge.common.errors import AlreadyRunning
+    from bridge.instance_lock import InstanceLock
     a, b = InstanceLock("mavlink udpout:127.0.0.1:1 system 1", tmp_path), InstanceLock(
         "mavlink udpout:127.0.0.1:1 system 1", tmp_path)
     other = InstanceLock("mavlink udpout:127.0.0.1:2 system 1", tmp_path)

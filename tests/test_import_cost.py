@@ -117,18 +117,18 @@ def test_no_controller_option_loads_scipy():
 _PROBE_CONNECT = """
 import json, socket, sys
 import bridge.daemon
-from bridge import mavlink_link
+from bridge.common import mavlink_codec
 before = "pymavlink.mavutil" in sys.modules
 s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
 s.bind(("127.0.0.1", 0))
-conn = mavlink_link.connect(f"udpout:127.0.0.1:{s.getsockname()[1]}", 255, 191)
+conn = mavlink_codec.connect(f"udpout:127.0.0.1:{s.getsockname()[1]}", 255, 191)
 conn.mav.heartbeat_send(18, 8, 0, 0, 4)
 frame = s.recv(300)
 mu = sys.modules["pymavlink.mavutil"]
-out = {"mavutil_before_connect": before, "is_datagram": mavlink_link.is_datagram(conn),
+out = {"mavutil_before_connect": before, "is_datagram": mavlink_codec.is_datagram(conn),
        "numpy": "numpy" in sys.modules,
        "dialects": sorted(m for m in sys.modules if m.startswith("pymavlink.dialects.v")),
-       "same_dialect": mu.mavlink is mavlink_link.mavlink, "mavlink2": frame[0] == 0xFD}
+       "same_dialect": mu.mavlink is mavlink_codec.mavlink, "mavlink2": frame[0] == 0xFD}
 conn.close()
 import pymavlink.quaternion
 from pymavlink.dialects.v10 import all as v10_all

@@ -13,8 +13,8 @@ from pathlib import Path
 
 import pytest
 
+from bridge.common.mavlink_codec import mavlink
 from bridge.daemon_config import MAVLINK
-from bridge.mavlink_link import mavlink
 from sim import sitl
 from tests.conftest import recv_until
 from tests.support import mavproxy as mp

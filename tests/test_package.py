@@ -25,7 +25,7 @@ from pathlib import Path
 
 import pytest
 
-from bridge.config import CONFIG_DIR, SHIPPED_SUFFIXES, resolve_beside
+from bridge.common.config import CONFIG_DIR, SHIPPED_SUFFIXES, resolve_beside
 from bridge.daemon_config import SCHEMA
 from sim import sitl
 
@@ -125,7 +125,7 @@ def test_the_wheel_carries_the_shipped_data_as_bridge_shipped_and_no_top_level_c
 
 
 def test_the_commands_import_the_wheel_not_the_checkout(installed):
-    probe = ("import importlib.util, json, bridge, controller, sim, bridge.config as c; "
+    probe = ("import importlib.util, json, bridge, controller, sim, bridge.common.config as c; "
              "print(json.dumps({'files': [bridge.__file__, controller.__file__, sim.__file__], "
              "'config_dir': str(c.CONFIG_DIR), 'top_level_config': importlib.util.find_spec('config') is not None}))")
     r = installed.run("python", "-c", probe)

@@ -226,7 +226,7 @@ def test_the_readme_gives_the_recommended_set_as_config():
     import tomllib
     from pathlib import Path
 
-    from bridge.config import ACTUATORS, CONTROLLER, controller_params as cfg_params, validate
+    from bridge.common.config import ACTUATORS, CONTROLLER, controller_params as cfg_params, validate
     from controller.presets import preset_keys as controller_keys
 
     text = (Path(__file__).resolve().parent.parent / "README.md").read_text()

@@ -5,7 +5,7 @@ from pathlib import Path
 import pytest
 
 from sim import reference
-from bridge.config import Key, Section
+from bridge.common.config import Key, Section
 from bridge.daemon_config import SCHEMA as DAEMON_SCHEMA
 from bridge.params import PARAMS
 from sim.vehicle_config import SCHEMA as VEHICLE_SCHEMA

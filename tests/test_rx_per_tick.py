@@ -18,11 +18,12 @@ from pathlib import Path
 
 import pytest
 
-from bridge.clock import Clock
+from bridge.common.clock import Clock
+from bridge.common.mavlink_codec import connect, depth_to_pressure_hpa
 from bridge.daemon_config import DaemonConfig
 from bridge.depth import DepthValidator
-from bridge.mavlink_link import connect, depth_to_pressure_hpa, enable_rx_stamps, last_rx_realtime_s
-from bridge.mavlink_node import DRAIN_MAX, MavlinkNode
+from bridge.transports.mavlink import DRAIN_MAX, MavlinkNode
+from bridge.transports.mavlink_udp import enable_rx_stamps, last_rx_realtime_s
 from sim import sitl
 
 linux_only = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="SIOCGSTAMPNS is Linux's")
@@ -171,7 +172,7 @@ def test_the_loop_wakes_once_per_tick_not_per_datagram(tmp_path):
 
 from hypothesis import given, settings, strategies as st  # noqa: E402
 
-from bridge.mavlink_link import FastDecoder, mavlink  # noqa: E402
+from bridge.common.mavlink_codec import FastDecoder, mavlink  # noqa: E402
 
 _FAST = {n: FastDecoder(n) for n in ("SCALED_PRESSURE2", "GLOBAL_POSITION_INT", "VFR_HUD")}
 

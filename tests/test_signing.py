@@ -6,9 +6,9 @@ import time
 import numpy as np
 import pytest
 
-from bridge.config import ConfigError
+from bridge.common.errors import ConfigError, SigningKeyError
+from bridge.common.mavlink_codec import load_signing_key, mavlink
 from bridge.daemon_config import DaemonConfig
-from bridge.mavlink_link import SigningKeyError, load_signing_key, mavlink
 from sim import sitl
 from tests.conftest import recv_until
 from tests.test_daemon_sitl import bridge_cfg, wait_daemon

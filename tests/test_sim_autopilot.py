@@ -10,8 +10,8 @@ import math
 
 import pytest
 
-from bridge import autopilot_protocol as ap
-from bridge.mavlink_link import depth_to_pressure_hpa, mavlink as M, override_channels
+from bridge.common import ardusub as ap
+from bridge.common.mavlink_codec import depth_to_pressure_hpa, mavlink as M, override_channels
 from sim.autopilot import Autopilot, DepthReading
 from sim.vehicle_config import load_vehicle
 

@@ -25,8 +25,7 @@ from pathlib import Path
 
 import pytest
 
-from bridge import autopilot_protocol as ap
-from bridge import mavlink_link as ml
+from bridge.common import ardusub as ap, mavlink_codec as ml
 from sim.plant import HeavePlant, PlantState
 from sim.vehicle_config import DEFAULT_VEHICLE_FILE, load_vehicle
 

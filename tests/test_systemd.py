@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from bridge.config import CONFIG_DIR
+from bridge.common.config import CONFIG_DIR
 from bridge.daemon_config import DaemonConfig
 from sim import sitl
 from tests.test_sd_notify import Listener

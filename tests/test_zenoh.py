@@ -13,7 +13,7 @@ import time
 import numpy as np
 import pytest
 
-from bridge.zenoh_transport import EVENT_FIELDS, TELEMETRY_FIELDS
+from bridge.transports.zenoh import EVENT_FIELDS, TELEMETRY_FIELDS
 from sim import sitl
 from tests.test_zenoh_helpers import Collector, bridge_stats, daemon_config, json_lines, run_watch, watch_cmd
 from tests.test_zenoh_helpers import zs  # noqa: F401  (fixture)

@@ -1,6 +1,6 @@
 """Shared pieces of the Zenoh tests: loopback sessions, collectors, configs, test certificates.
 
-Every session opened here goes through bridge.zenoh_config.session_config,
+Every session opened here goes through bridge.common.zenoh_config.session_config,
 which disables multicast scouting and gossip and never listens on an
 endpoint it was not given; every endpoint is tcp/127.0.0.1 (or tls/).
 """
@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from bridge.zenoh_config import _get, session_config
+from bridge.common.zenoh_config import _get, session_config
 from sim import sitl
 
 ROOT = Path(__file__).resolve().parent.parent

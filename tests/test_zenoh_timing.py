@@ -37,7 +37,7 @@ CASES = ("zenoh-off", "no-router", "router+watcher", "stalled-subscriber-via-rou
 STALLED = """
 import sys, time, zenoh
 sys.path.insert(0, {root!r})
-from bridge.zenoh_config import session_config
+from bridge.common.zenoh_config import session_config
 zc = session_config(mode={mode!r}, connect=[{ep!r}], listen=[])
 zc.insert_json5("transport/link/tcp/so_rcvbuf", "4096")     # small buffers: the stall bites in a second
 zc.insert_json5("connect/retry", '{{"period_init_ms": 100, "period_max_ms": 200, "period_increase_factor": 1}}')

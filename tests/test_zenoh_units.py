@@ -7,13 +7,11 @@ from pathlib import Path
 
 import pytest
 
-from bridge.config import ConfigError
+from bridge.common.errors import CommandError, ConfigError
+from bridge.common.zenoh_config import _get, check_command_security, keys, parse_command, session_config
 from bridge.daemon_config import DaemonConfig
 from bridge.transports import CommandResult, TickRecord
-from bridge.zenoh_config import (CommandError, _get, check_command_security, keys, parse_command,
-                                 session_config)
-from bridge.zenoh_transport import (EVENT_FIELDS, STATUS_QUEUE, TELEMETRY_FIELDS, ZenohTransport,
-                                    telemetry_record)
+from bridge.transports.zenoh import EVENT_FIELDS, STATUS_QUEUE, TELEMETRY_FIELDS, ZenohTransport, telemetry_record
 from controller.complementary import ControlOutput
 from sim import sitl
 from tests.test_zenoh_helpers import CONFIG, ZENOH_TOML, daemon_config

@@ -21,17 +21,18 @@ import math
 import time
 from collections import deque
 
-from .autopilot_protocol import PARAM_BARO_PRIMARY, gnd_press_param, mode_number
-from .autopilot_watch import AutopilotState, ChannelEcho, DepthSourceCheck, RateMeter, StartSequence, StreamRequest
-from .config import ConfigError
-from .depth import DepthValidator
-from .transports import ActuatorSink, Transport
-from .mavlink_link import (RC_IGNORE, ArrivalClock, FastDecoder, SigningKeyError, UdpPeer, ballast_to_relays,
-                           ballast_to_servo_us, connect, decode_datagram, enable_rx_stamps, frame_msgid, is_datagram,
-                           last_rx_realtime_s, link_fd, load_signing_key, looks_like_mavlink, mavlink, msg_ids,
-                           override_channels, pressure_to_depth_m, pwm_pct_to_us, relative_alt_to_depth_m,
-                           setup_signing, vfr_alt_to_depth_m)
-from .ratelog import RateLimitedLog
+from ..common.ardusub import PARAM_BARO_PRIMARY, gnd_press_param, mode_number
+from ..common.counters import Counters
+from ..common.errors import ConfigError, SigningKeyError
+from ..common.mavlink_codec import (RC_IGNORE, FastDecoder, ballast_to_relays, ballast_to_servo_us, connect,
+                                    decode_datagram, frame_msgid, is_datagram, link_fd, load_signing_key,
+                                    looks_like_mavlink, mavlink, msg_ids, override_channels, pressure_to_depth_m,
+                                    pwm_pct_to_us, relative_alt_to_depth_m, setup_signing, vfr_alt_to_depth_m)
+from ..common.ratelog import RateLimitedLog
+from ..depth import DepthValidator
+from . import ActuatorSink, Transport
+from .mavlink_autopilot import AutopilotState, ChannelEcho, DepthSourceCheck, RateMeter, StartSequence, StreamRequest
+from .mavlink_udp import ArrivalClock, UdpPeer, enable_rx_stamps, last_rx_realtime_s
 
 log = logging.getLogger("depth-bridge")
 
@@ -57,13 +58,13 @@ STATUSTEXT_EVENTS = frozenset({"failsafe_entered", "failsafe_cleared", "stop", "
                                "can_two_senders", "can_two_senders_cleared"})
 
 
-class Counters(dict):
-    def inc(self, key: str, n: int = 1) -> None:
-        self[key] = self.get(key, 0) + n
-
-
 class MavlinkNode(Transport, ActuatorSink):
     name = "mavlink"
+
+    @classmethod
+    def build(cls, cfg, daemon) -> "MavlinkNode":
+        return cls(cfg, daemon.validator, daemon.clock.now, lockstep=daemon.lockstep,
+                   heartbeat_stamp=daemon.hb_clock.now, from_monotonic=daemon.clock.from_monotonic)
 
     def __init__(self, cfg, validator: DepthValidator, stamp, *, lockstep: bool = False, heartbeat_stamp=None,
                  from_monotonic=None):

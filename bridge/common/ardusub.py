@@ -15,7 +15,7 @@ names differ; 4.5 names are used here).
 """
 from __future__ import annotations
 
-from .mavlink_link import mavlink
+from .mavlink_codec import mavlink
 
 # --- flight modes ---------------------------------------------------------------------
 

@@ -1,6 +1,6 @@
 """Telemetry to shore and commands from shore over Zenoh: the daemon's telemetry sink.
 
-Key space (``bridge.zenoh_config.keys``), for vehicle ``V``:
+Key space (``bridge.common.zenoh_config.keys``), for vehicle ``V``:
 
 - ``auv/V/depth/telemetry``  one JSON record per tick (or decimated);
 - ``auv/V/depth/events``     failsafe entry/exit, setpoint changes, start, stop;
@@ -46,10 +46,11 @@ from collections import deque
 
 import zenoh
 
-from .ratelog import RateLimitedLog
-from .transports import CommandResult, ShoreEndpoint, TickRecord, Transport
-from .zenoh_config import (COMMANDS, SCHEMA_VERSION, CommandError, daemon_session_config, effective_mode,
-                           endpoints, keys, parse_command)
+from ..common.errors import CommandError
+from ..common.ratelog import RateLimitedLog
+from ..common.zenoh_config import (COMMANDS, SCHEMA_VERSION, daemon_session_config, effective_mode, endpoints, keys,
+                                   parse_command)
+from . import CommandResult, ShoreEndpoint, TickRecord, Transport
 
 log = logging.getLogger("depth-bridge")
 
@@ -104,6 +105,10 @@ def _error_doc(reason: str) -> dict:
 
 class ZenohTransport(Transport):
     name = "zenoh"
+
+    @classmethod
+    def build(cls, cfg, daemon) -> "ZenohTransport":
+        return cls(cfg, daemon)
 
     def __init__(self, cfg, endpoint: ShoreEndpoint):
         self.cfg = cfg

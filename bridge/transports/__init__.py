@@ -1,4 +1,4 @@
-"""The small interfaces the loop talks to, and the factory that builds them from config.
+"""The transports: the small interfaces the loop talks to, and the table that builds them from config.
 
 The loop does not know which bus it talks to (as python-can puts every
 adapter behind BusABC).  Three roles:
@@ -17,12 +17,23 @@ socketcand client and Zenoh deliver that way); in both cases the loop
 thread never waits on it beyond its deadline.  A transport that reads its
 fds itself at the start of each tick (in ``service``) says so with
 ``wake_on_input = False``, and the loop then sleeps to its deadline.
+
+Each transport is one module of this package, named in ``BACKENDS`` (as
+python-can's ``can/interfaces/`` and its ``BACKENDS`` table): the module and
+class, and whether a config uses it.  ``build_transports`` imports the
+modules a config uses and nothing else, so a daemon without CAN or Zenoh
+never loads cantools, python-can or zenoh.  To add a transport: write a
+module here with a ``Transport`` subclass (``ActuatorSink`` too if it can
+carry the commands) whose ``build(cfg, daemon)`` makes it, give it a
+config section (bridge/daemon_config.py), and add its row to ``BACKENDS``.
+Its ``name`` is what ``[outputs] actuators`` names.
 """
 from __future__ import annotations
 
+import importlib
 import math
 from abc import ABC, abstractmethod
-from typing import Callable, NamedTuple, Protocol
+from typing import Any, Callable, NamedTuple, Protocol
 
 
 class TickRecord(NamedTuple):
@@ -47,6 +58,13 @@ class Transport(ABC):
     name = "transport"
     vehicle_heard_t: float | None = None    # last time the vehicle itself was heard (liveness)
     wake_on_input = True                    # False: the loop need not wake for its fds between ticks
+
+    @classmethod
+    def build(cls, cfg, daemon) -> "Transport":
+        """The transport for this config, made with what it needs of the daemon (``bridge.daemon.Daemon``):
+        its ``validator``, ``clock``, ``hb_clock``, ``lockstep``, ``event``, or the daemon itself as a
+        ``ShoreEndpoint``.  Read here, once: the transport keeps what it is given and nothing else of the daemon."""
+        raise NotImplementedError(f"{cls.__name__} is not built from a daemon config")
 
     def fds(self) -> dict[int, Callable[[], None]]:
         """File descriptors to wait on, each with the handler that drains it."""
@@ -121,3 +139,41 @@ class ShoreEndpoint(Protocol):
     def status(self) -> dict:
         """The daemon's part of the status document: failsafe_causes, mission_started, autopilot,
         config, counters.  Built when called; the caller encodes it before the loop goes on."""
+
+
+# --- the table ---------------------------------------------------------------------------------
+
+class Backend(NamedTuple):
+    """One transport: where its class is, and whether a config uses it (decided without importing it)."""
+
+    module: str
+    cls: str
+    used: Callable[[Any], bool]        # cfg -> does this config use it (a DaemonConfig, or its raw sections)
+
+
+def _can_used(cfg) -> bool:
+    return cfg["depth"]["source"] == "CAN" or cfg["outputs"]["actuators"] == "can"
+
+
+# In the order the daemon builds, starts, services and closes them.
+BACKENDS: dict[str, Backend] = {
+    "mavlink": Backend("bridge.transports.mavlink", "MavlinkNode", lambda cfg: bool(cfg["mavlink"]["endpoint"])),
+    "can": Backend("bridge.transports.can", "CanTransport", _can_used),
+    "zenoh": Backend("bridge.transports.zenoh", "ZenohTransport", lambda cfg: bool(cfg["zenoh"]["enabled"])),
+}
+
+
+def used_by(cfg) -> list[str]:
+    """The names of the transports a config uses, in BACKENDS order."""
+    return [name for name, b in BACKENDS.items() if b.used(cfg)]
+
+
+def transport_class(name: str) -> type[Transport]:
+    """The class of the transport ``name``, its module imported now."""
+    b = BACKENDS[name]
+    return getattr(importlib.import_module(b.module), b.cls)
+
+
+def build_transports(cfg, daemon) -> list[Transport]:
+    """Every transport the config uses, built in BACKENDS order (``Transport.build``)."""
+    return [transport_class(name).build(cfg, daemon) for name in used_by(cfg)]

@@ -1,7 +1,7 @@
 """The daemon's view of an ArduSub autopilot: small state machines, no I/O.
 
 Each part owns its state and is driven by decoded messages and the
-daemon's clock; the MAVLink node (bridge/mavlink_node.py) feeds them and
+daemon's clock; the MAVLink node (bridge/transports/mavlink.py) feeds them and
 sends what they ask for.
 
 * ``AutopilotState``: armed, flight mode and system status from HEARTBEAT,
@@ -23,8 +23,8 @@ from __future__ import annotations
 
 from array import array
 
-from .autopilot_protocol import HEAVE_DIRECT_MODES, SCALED_PRESSURE_INSTANCE, is_armed, mode_name
-from .mavlink_link import mavlink
+from ..common.ardusub import HEAVE_DIRECT_MODES, SCALED_PRESSURE_INSTANCE, is_armed, mode_name
+from ..common.mavlink_codec import mavlink
 
 
 class AutopilotState:

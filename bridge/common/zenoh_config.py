@@ -29,7 +29,8 @@ import re
 from pathlib import Path
 from typing import Any
 
-from .config import ConfigError, resolve_beside
+from .config import resolve_beside
+from .errors import CommandError, ConfigError
 
 SCHEMA_VERSION = 1
 MODES = ("client", "peer", "router")
@@ -266,15 +267,6 @@ def _intersects(k: str, cmd) -> bool:
 
 
 # --- commands from shore: the wire format -----------------------------------------------------
-class CommandError(ValueError):
-    """A refused command; ``kind`` is the counter it goes to."""
-
-    def __init__(self, kind: str, reason: str):
-        super().__init__(reason)
-        self.kind = kind
-        self.reason = reason
-
-
 MAX_COMMAND_BYTES = 1024
 
 

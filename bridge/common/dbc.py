@@ -1,60 +1,37 @@
-"""The CAN side shared by the daemon and the simulated vehicle: database, checks, bus link.
+"""The CAN database both ends of the bus share: the mapping, the encoder and the checks.
 
 Both ends of the bus encode and decode with this module, so a frame means
 the same thing to both:
 
 * the frames and signals come from a DBC file (``config/auv.dbc``, read with
-  cantools); the ``[can]`` config section names which frame and signal carries
-  what (``CanMap``).  No frame layout is written in Python;
+  cantools); the ``[can]`` config section (``CAN``, below) names which frame
+  and signal carries what (``CanMap``).  No frame layout is written in Python;
 * ``Encoder`` builds ``can.Message`` objects with each frame's 4-bit alive
   counter, ``RxChecker`` checks every received frame (known ID, DLC, decoding,
-  signal ranges from the DBC, counter continuity) and says why it refused one;
-* ``open_bus`` opens any python-can interface with a deadline and a clear
-  one-line ``CanBusError``; ``CanLink`` owns a bus's life: a receive thread that
-  stamps arrival times into a bounded deque, a send thread (so a stuck bus never
-  blocks the caller), and rebuilding the bus with backoff when it fails.
-  python-can's socketcand client does not reconnect, spins when the server has
-  gone, and can block forever on a silent server: all three are handled here.
+  signal ranges from the DBC, counter continuity) and says why it refused one.
+
+The bus itself (opening it, a receive and a send thread, reconnecting) is
+bridge/common/can_bus.py.  cantools and python-can are imported on first use.
 """
 from __future__ import annotations
 
 import collections
-import errno
-import logging
 import math
-import socket
-import threading
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
-from .config import CONFIG_DIR, ConfigError
-from .mavlink_link import EndpointError
-from .ratelog import RateLimitedLog
-
-log = logging.getLogger("depth-bridge.can")
-# python-can's socketcand client warns on every split TCP read ("Got incomplete message").
-logging.getLogger("can.interfaces.socketcand").setLevel(logging.ERROR)
+from .config import CONFIG_DIR, Key, Section
+from .errors import BadFrame, ConfigError
 
 # Units a depth signal may carry (by its unit in the DBC), as factors to hPa; "m" is a depth.
 PRESSURE_UNITS_TO_HPA = {"Pa": 0.01, "hPa": 1.0, "mbar": 1.0, "kPa": 10.0, "bar": 1000.0, "dbar": 100.0}
 
 # Codes of the heartbeat frame (see the DBC's VAL_ tables).
 STATE_CODES = {"boot": 0, "active": 1, "failsafe": 2, "stopped": 3}
-from .failsafe import FAILSAFE_CODES  # noqa: E402,F401  (the heartbeat frame's Failsafe signal)
-
-
-class CanBusError(EndpointError):
-    """A CAN bus that cannot be opened: unknown interface, missing channel, unreachable hub."""
-
-
-class BadFrame(Exception):
-    """A received frame refused by RxChecker: ``reason`` is the counter's name."""
-
-    def __init__(self, reason: str, detail: str, role: str | None = None):
-        super().__init__(f"{reason}: {detail}")
-        self.reason, self.detail, self.role = reason, detail, role
+# The failsafe action in force as a number (bridge/failsafe.py names the actions): the heartbeat
+# frame's Failsafe signal, and the daemon's trace column.
+FAILSAFE_CODES = {None: 0, "warn": 1, "neutral": 2, "surface": 3, "hold": 4}
 
 
 # --- the database and the mapping ------------------------------------------------
@@ -382,356 +359,46 @@ class RxChecker:
             self.conflicts.add(spec.role)
 
 
-# --- opening a bus ---------------------------------------------------------------------
+# --- the [can] section ---------------------------------------------------------------
 
-def bus_config(c: dict) -> dict:
-    """can.Bus keyword arguments from a [can] section (bus_options passed through)."""
-    kw = dict(c.get("bus_options") or {})
-    iface = c["interface"]
-    kw["interface"] = iface
-    kw["channel"] = c["channel"]
-    if iface == "socketcand":
-        kw["host"], kw["port"] = c["host"], c["port"]
-        kw["tcp_tune"] = True            # without it Nagle and delayed ACKs add 30-45 ms spikes
-    elif iface not in ("socketcan", "virtual"):
-        kw.setdefault("bitrate", c["bitrate"])
-    return kw
-
-
-def describe_bus(kw: dict) -> str:
-    if kw.get("interface") == "socketcand":
-        return f"socketcand {kw['host']}:{kw['port']} channel {kw['channel']!r}"
-    return f"{kw.get('interface')} channel {kw.get('channel')!r}"
-
-
-def probe_socketcand(host: str, port: int, timeout_s: float) -> None:
-    """Connect, expect '< hi >', close; a one-line CanBusError otherwise (never python-can's 10 s spin)."""
-    where = f"socketcand hub {host}:{port}"
-    try:
-        s = socket.create_connection((host, port), timeout=timeout_s)
-    except ConnectionRefusedError:
-        raise CanBusError(f"{where} is unreachable: connection refused (is `depth-sim vehicle --can-hub {port}`, "
-                          f"`depth-sim can-hub --port {port}` or socketcand running?)") from None
-    except socket.timeout:
-        raise CanBusError(f"{where} is unreachable: no answer within {timeout_s:g} s") from None
-    except OSError as e:
-        raise CanBusError(f"{where} is unreachable: {e.strerror or e}") from None
-    try:
-        s.settimeout(timeout_s)
-        try:
-            hello = s.recv(256)
-        except socket.timeout:
-            raise CanBusError(f"{where} accepted the connection but said nothing within {timeout_s:g} s "
-                              f"(not a socketcand server?)") from None
-        except OSError as e:
-            raise CanBusError(f"{where}: {e.strerror or e}") from None
-        if not hello.startswith(b"< hi >"):
-            raise CanBusError(f"{where} is not a socketcand server (it said {hello[:40]!r})")
-    finally:
-        s.close()
-
-
-def _explain(kw: dict, e: BaseException) -> str:
-    import can
-    what = describe_bus(kw)
-    iface = kw.get("interface")
-    if isinstance(e, NotImplementedError) or (isinstance(e, can.CanInterfaceNotImplementedError)):
-        from can.interfaces import VALID_INTERFACES
-        if iface not in VALID_INTERFACES:
-            return (f"CAN interface {iface!r} does not exist; python-can knows: "
-                    + ", ".join(sorted(VALID_INTERFACES)))
-        return f"CAN interface {iface!r} is not available here: {e}"
-    if isinstance(e, OSError) and e.errno == errno.EAFNOSUPPORT:
-        return f"CAN bus {what}: this machine has no kernel CAN (AF_CAN is not supported); use interface = \"socketcand\""
-    if isinstance(e, OSError) and e.errno == errno.ENODEV or "No such device" in str(e):
-        return f"CAN bus {what}: the channel does not exist (for vcan0: sudo modprobe vcan; " \
-               f"sudo ip link add dev vcan0 type vcan; sudo ip link set up vcan0)"
-    if isinstance(e, TypeError):
-        return f"CAN bus {what}: bad arguments for interface {iface!r}: {e}"
-    text = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-    if "could not open bus" in text:
-        return f"CAN bus {what}: the server refused the channel ({text})"
-    return f"CAN bus {what}: {text}"
-
-
-def open_bus(kw: dict, timeout_s: float = 2.0, wait_s: float = 0.0):
-    """A python-can bus, or CanBusError (one line) within about timeout_s (+ wait_s).
-
-    For socketcand the server is probed first (it must say '< hi >'), retried
-    every 0.1 s for up to wait_s while the port refuses (a hub still starting).
-    The constructor runs in a helper thread with a deadline: python-can's
-    handshake has no timeout and hangs on a server that accepts and stays silent.
-    """
-    import can
-    if kw.get("interface") == "socketcand":
-        end = time.monotonic() + wait_s
-        while True:
-            try:
-                probe_socketcand(kw["host"], kw["port"], min(timeout_s, 1.0))
-                break
-            except CanBusError as e:
-                if "refused" not in str(e) or time.monotonic() >= end:
-                    raise
-                time.sleep(0.1)
-    box: dict[str, Any] = {}
-    done = threading.Event()
-
-    def make():
-        try:
-            bus = can.Bus(ignore_config=True, **kw)
-            box["bus"] = bus
-            if box.get("abandoned"):
-                bus.shutdown()
-        except BaseException as e:       # everything python-can raises: CanError, OSError, TypeError, ...
-            box["error"] = e
-        finally:
-            done.set()
-
-    t = threading.Thread(target=make, name="can-open", daemon=True)
-    t.start()
-    if not done.wait(timeout_s):
-        box["abandoned"] = True
-        raise CanBusError(f"CAN bus {describe_bus(kw)}: not open after {timeout_s:g} s "
-                          f"(the server accepted the connection but did not finish the handshake)")
-    if "error" in box:
-        raise CanBusError(_explain(kw, box["error"])) from None
-    return box["bus"]
-
-
-def _peer_closed(bus) -> bool:
-    """True if a socketcand bus's TCP peer has closed (python-can then spins in recv and returns None)."""
-    sock = getattr(bus, "_SocketCanDaemonBus__socket", None)
-    if sock is None:
-        return False
-    try:
-        return sock.recv(1, socket.MSG_PEEK | socket.MSG_DONTWAIT) == b""
-    except (BlockingIOError, InterruptedError):
-        return False
-    except OSError:
-        return True
-
-
-class Counters(dict):
-    def inc(self, key: str, n: int = 1) -> None:
-        self[key] = self.get(key, 0) + n
-
-
-class CanLink:
-    """A python-can bus with a receive thread, a send thread, and reconnection.
-
-    The receive thread calls ``bus.recv(timeout)``, stamps each frame with
-    ``stamp()`` on arrival and appends ``(t, msg)`` to a bounded deque (the
-    oldest are dropped and counted when the owner does not keep up); the
-    owner takes them with ``drain()`` in its own thread.  ``send()`` never
-    blocks: frames go to a bounded queue that the send thread writes out.
-
-    When the bus fails (an exception in recv or send, the socketcand peer
-    closing, a bus-off error frame) the receive thread shuts it down and
-    re-opens it with backoff (``reconnect_min_s`` doubling up to
-    ``reconnect_max_s``), each attempt bounded by ``open_timeout_s``.  Frames
-    sent meanwhile are dropped and counted.  Neither thread calls back into
-    the owner except through ``on_rx`` (a cheap wake-up hook).
-    """
-
-    RECV_TIMEOUT_S = 0.05
-
-    def __init__(self, bus_kw: dict, *, stamp: Callable[[], float] = time.monotonic, name: str = "can",
-                 rx_maxlen: int = 4096, tx_maxlen: int = 256, open_timeout_s: float = 2.0,
-                 reconnect_min_s: float = 0.2, reconnect_max_s: float = 5.0,
-                 on_rx: Callable[[], None] | None = None, logger: logging.Logger | None = None):
-        self.kw = dict(bus_kw)
-        self.desc = describe_bus(self.kw)
-        self.stamp = stamp
-        self.name = name
-        self.open_timeout_s = open_timeout_s
-        self.reconnect_min_s, self.reconnect_max_s = reconnect_min_s, max(reconnect_max_s, reconnect_min_s)
-        self.on_rx = on_rx
-        self.log = logger or log
-        self.counters = Counters()
-        self._rxq: collections.deque = collections.deque()
-        self._rx_maxlen = rx_maxlen
-        self._txq: collections.deque = collections.deque()
-        self._tx_maxlen = tx_maxlen
-        self._tx_cv = threading.Condition()
-        self._bus = None
-        self._failed_bus = None          # set by the send thread; the receive thread rebuilds
-        self._closing = False
-        self._threads: list[threading.Thread] = []
-        self._lost_at: float | None = None
-        self._attempts = 0
-        self._warn = RateLimitedLog(self.log)     # per kind: at once, then at most every 10 s
-        self.connected = threading.Event()
-
-    # -- life cycle -------------------------------------------------------------------
-    def open(self, wait_s: float = 0.0) -> None:
-        """Open the bus now (CanBusError if impossible)."""
-        self._bus = open_bus(self.kw, self.open_timeout_s, wait_s)
-        self.connected.set()
-
-    def start(self) -> None:
-        if self._threads:
-            return
-        bus = self._bus
-        if bus is not None:                 # frames queued before start are old: not stamped as new
-            for _ in range(100_000):
-                try:
-                    if bus.recv(0) is None:
-                        break
-                except Exception:
-                    break
-                self.counters.inc("rx_before_start")
-        for target, nm in ((self._rx_loop, "rx"), (self._tx_loop, "tx")):
-            t = threading.Thread(target=target, name=f"{self.name}-{nm}", daemon=True)
-            t.start()
-            self._threads.append(t)
-
-    def close(self, flush_s: float = 0.3) -> None:
-        end = time.monotonic() + flush_s
-        while self._txq and self._threads and time.monotonic() < end and self._bus is not None:
-            time.sleep(0.005)
-        self._closing = True
-        with self._tx_cv:
-            self._tx_cv.notify_all()
-        for t in self._threads:
-            t.join(1.0)
-        self._threads = []
-        bus, self._bus = self._bus, None
-        self.connected.clear()
-        if bus is not None:
-            try:
-                bus.shutdown()
-            except Exception:
-                pass
-
-    # -- the owner's side ---------------------------------------------------------------
-    def send(self, msg) -> None:
-        with self._tx_cv:
-            if len(self._txq) >= self._tx_maxlen:
-                self._txq.popleft()
-                self.counters.inc("tx_dropped_queue_full")
-            self._txq.append(msg)
-            self._tx_cv.notify()
-
-    def drain(self, limit: int = 100_000) -> list:
-        out = []
-        q = self._rxq
-        while q and len(out) < limit:
-            out.append(q.popleft())
-        return out
-
-    # -- threads ----------------------------------------------------------------------------
-    def _warned(self, key: str, level: int, fmt: str, *args) -> None:
-        self._warn.log(level, key, fmt, *args)
-
-    def _lost(self, bus, why: str) -> None:
-        """Called in the receive thread: drop the bus, schedule the rebuild."""
-        if bus is not self._bus:
-            return
-        self._bus = None
-        self.connected.clear()
-        self.counters.inc("bus_lost")
-        self._lost_at = time.monotonic()
-        self._attempts = 0
-        self.log.warning("%s: CAN bus %s lost (%s); reconnecting with backoff", self.name, self.desc, why)
-        try:
-            bus.shutdown()
-        except Exception:
-            pass
-
-    def _reconnect(self) -> None:
-        # Attempt k waits reconnect_min_s * 2**k (at most reconnect_max_s) after the previous one.
-        delay = min(self.reconnect_min_s * (2 ** self._attempts), self.reconnect_max_s)
-        wait_until = time.monotonic() + delay
-        while not self._closing and time.monotonic() < wait_until:
-            time.sleep(min(0.05, max(0.0, wait_until - time.monotonic())))
-        if self._closing:
-            return
-        self._attempts += 1
-        try:
-            bus = open_bus(self.kw, min(self.open_timeout_s, 1.0))
-        except CanBusError as e:
-            self.counters.inc("reconnect_failures")
-            if self._attempts == 1:
-                self.log.info("%s: reconnect failed (%s); retrying every %g s at most", self.name, e,
-                              self.reconnect_max_s)
-            return
-        if self._closing:
-            bus.shutdown()
-            return
-        self._failed_bus = None
-        self._bus = bus
-        self.connected.set()
-        self.counters.inc("reconnects")
-        gone = time.monotonic() - (self._lost_at or time.monotonic())
-        self.log.warning("%s: CAN bus %s reconnected after %.1f s (%d attempt%s)", self.name, self.desc, gone,
-                         self._attempts, "" if self._attempts == 1 else "s")
-
-    def _rx_loop(self) -> None:
-        import can
-        q = self._rxq
-        while not self._closing:
-            bus = self._bus
-            if bus is None:
-                self._reconnect()
-                continue
-            if self._failed_bus is bus:
-                self._lost(bus, "send failed")
-                continue
-            try:
-                msg = bus.recv(timeout=self.RECV_TIMEOUT_S)
-            except (can.CanError, OSError, ValueError) as e:
-                if not self._closing:
-                    self.counters.inc("rx_errors")
-                    self._lost(bus, f"receive error: {str(e).splitlines()[0] if str(e) else type(e).__name__}")
-                continue
-            except Exception as e:           # a driver bug must not end the thread
-                self.counters.inc("rx_errors")
-                self._warned("rx-bug", logging.ERROR, "%s: unexpected receive error %r", self.name, e)
-                self._lost(bus, repr(e))
-                continue
-            if msg is None:
-                if _peer_closed(bus):
-                    self._lost(bus, "the server closed the connection")
-                continue
-            t = self.stamp()
-            if msg.is_error_frame and msg.arbitration_id & 0x40:      # CAN_ERR_BUSOFF (SocketCAN)
-                self.counters.inc("bus_off")
-                self._lost(bus, "bus-off")
-                continue
-            if len(q) >= self._rx_maxlen:
-                q.popleft()
-                self.counters.inc("rx_dropped_queue_full")
-            q.append((t, msg))
-            self.counters.inc("rx")
-            if self.on_rx is not None:
-                try:
-                    self.on_rx()
-                except Exception:
-                    pass
-
-    def _tx_loop(self) -> None:
-        import can
-        while True:
-            with self._tx_cv:
-                while not self._txq and not self._closing:
-                    self._tx_cv.wait(0.5)
-                if self._closing and not self._txq:
-                    return
-                batch = list(self._txq)
-                self._txq.clear()
-            for m in batch:
-                bus = self._bus
-                if bus is None or bus is self._failed_bus:
-                    self.counters.inc("tx_dropped_no_bus")
-                    continue
-                try:
-                    bus.send(m)
-                    self.counters.inc("tx")
-                except (can.CanError, OSError, ValueError) as e:
-                    self.counters.inc("tx_errors")
-                    self._failed_bus = bus
-                    self._warned(f"tx:{type(e).__name__}", logging.WARNING, "%s: send failed on %s: %s "
-                               "(further ones counted)", self.name, self.desc, e)
-                except Exception as e:
-                    self.counters.inc("tx_errors")
-                    self._warned("tx-bug", logging.ERROR, "%s: unexpected send error %r", self.name, e)
+# The CAN bus and its database, read by the daemon (bridge/transports/can.py) and the simulated
+# vehicle (sim/vehicle_can.py).  The frame layout lives in the DBC; these keys say which bus, and
+# which frame and signal carries what.
+CAN = Section("can", (
+    Key("interface", str, "socketcand", doc="any python-can interface: socketcand, socketcan, pcan, kvaser, ..."),
+    Key("channel", str, "vcan0", doc="vcan0 / can0 for socketcan; the bus a socketcand server serves"),
+    Key("host", str, "127.0.0.1", doc="socketcand server (interface = socketcand)"),
+    Key("port", int, 29536, 1, 65535, doc="socketcand server port"),
+    Key("bitrate", int, 500000, 10000, 1000000,
+        doc="passed to interfaces that set it (socketcan and socketcand buses are configured outside)"),
+    Key("bus_options", dict, {}, doc="further can.Bus keyword arguments, passed through (e.g. {fd = false})"),
+    Key("open_timeout_s", float, 2.0, 0.1, 30.0,
+        doc="opening the bus (probe, handshake) gives up after this; at start a refusing hub is retried this long"),
+    Key("reconnect_min_s", float, 0.2, 0.01, 60.0, doc="first retry after the bus is lost; doubles up to max"),
+    Key("reconnect_max_s", float, 5.0, 0.1, 600.0),
+    Key("rx_queue", int, 4096, 16, 1_000_000, doc="frames buffered between the receive thread and the loop"),
+    Key("dbc_file", str, "auv.dbc", doc="the bus database, relative to this file's folder or config/"),
+    Key("counter_signal", str, "Counter", doc="the alive counter signal, in every frame used"),
+    Key("counter_resync_s", float, 1.0, 0.01, 60.0,
+        doc="after this long without a frame of an ID, its next counter value starts afresh"),
+    Key("depth_frame", str, "DEPTH", doc="frame carrying the depth (\"\": none)"),
+    Key("depth_signal", str, "Depth", doc="depth in m, or absolute pressure in Pa/hPa/mbar/kPa/bar (its DBC unit)"),
+    Key("depth_status_signal", str, "Status", doc="sensor status signal (\"\": none)"),
+    Key("depth_status_ok", int, 0, 0, 2**32, doc="the status value of a good sample"),
+    Key("ballast_frame", str, "BALLAST_CMD"),
+    Key("ballast_signal", str, "Ballast", doc="-1 eject, 0 stop, +1 inject"),
+    Key("thruster_frame", str, "THRUSTER_CMD"),
+    Key("thruster_signals", list, ["Bow", "Stern"], item_type=str, doc="one signed PWM % signal per vertical jet"),
+    Key("thruster_signs", list, [1, 1], -1, 1, item_type=int,
+        doc="per jet: +1 if a positive value pushes down, -1 if it pushes up"),
+    Key("status_frame", str, "VEHICLE_STATUS", doc="the vehicle's status: its liveness (\"\": none)"),
+    Key("status_tank_signal", str, "TankWater", doc="\"\": none"),
+    Key("status_ballast_signal", str, "Ballast", doc="\"\": none"),
+    Key("status_thruster_signals", list, ["Bow", "Stern"], item_type=str),
+    Key("status_timeout_signal", str, "TimedOut", doc="1: jets neutral, commands timed out (\"\": none)"),
+    Key("heartbeat_frame", str, "BRIDGE_HEARTBEAT", doc="the daemon's heartbeat and state (\"\": none)"),
+    Key("heartbeat_period_s", float, 1.0, 0.0, 60.0, doc="mission seconds between heartbeats (0: every tick)"),
+    Key("heartbeat_state_signal", str, "State", doc="0 boot, 1 active, 2 failsafe, 3 stopped (\"\": none)"),
+    Key("heartbeat_failsafe_signal", str, "Failsafe", doc="0 none, 1 warn, 2 neutral, 3 surface, 4 hold (\"\": none)"),
+    Key("heartbeat_setpoint_signal", str, "Setpoint", doc="depth setpoint in m (\"\": none)"),
+))

@@ -2,11 +2,11 @@
 
 Depth source when [depth] source = "CAN"; actuator sink when [outputs]
 actuators = "can"; either, or both, beside MAVLink.  The frames are the
-DBC's, mapped by the [can] section (bridge/can_db.py), so the simulated
+DBC's, mapped by the [can] section (bridge/common/dbc.py), so the simulated
 vehicle and the daemon encode both ends with the same code.
 
 Threads: python-can's socketcand client has no fileno, so a receive thread
-(bridge.can_db.CanLink) stamps each frame on arrival into a bounded deque
+(bridge.common.can_bus.CanLink) stamps each frame on arrival into a bounded deque
 and ``service()``, in the loop thread at the start of every tick, checks
 them and offers the depth samples to the validator.  Sends go through a
 send thread, so a stuck bus never holds a tick.  Every received frame is
@@ -31,11 +31,13 @@ import logging
 import math
 from typing import Callable
 
-from .can_db import FAILSAFE_CODES, STATE_CODES, BadFrame, CanLink, CanMap, Counters, Encoder, RxChecker, \
-    bus_config, clamp_to_signal, describe_bus
-from .depth import DepthValidator
-from .ratelog import RateLimitedLog
-from .transports import ActuatorSink, TickRecord, Transport
+from ..common.can_bus import CanLink, bus_config, describe_bus
+from ..common.counters import Counters
+from ..common.dbc import FAILSAFE_CODES, STATE_CODES, CanMap, Encoder, RxChecker, clamp_to_signal
+from ..common.errors import BadFrame
+from ..common.ratelog import RateLimitedLog
+from ..depth import DepthValidator
+from . import ActuatorSink, TickRecord, Transport
 
 log = logging.getLogger("depth-bridge")
 
@@ -46,12 +48,16 @@ def can_map_of(cfg) -> CanMap:
     m = getattr(cfg, "can_map", None)
     if m is not None:
         return m
-    from .daemon_config import check_can
+    from ..daemon_config import check_can
     return check_can(cfg.raw, str(cfg.path))
 
 
 class CanTransport(Transport, ActuatorSink):
     name = "can"
+
+    @classmethod
+    def build(cls, cfg, daemon) -> "CanTransport":
+        return cls(cfg, daemon.validator, daemon.clock.now, daemon.event)
 
     def __init__(self, cfg, validator: DepthValidator, stamp,
                  events: Callable[[str, str, str], None] | None = None):

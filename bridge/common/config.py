@@ -14,6 +14,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
 
+from .errors import ConfigError
+
 REQUIRED = object()
 
 
@@ -29,7 +31,7 @@ def _shipped_dir() -> Path:
     try:
         where = resources.files("bridge.shipped")
     except ModuleNotFoundError:
-        return Path(__file__).resolve().parent.parent / "config"
+        return Path(__file__).resolve().parents[2] / "config"
     return Path(where)      # pip installs packages as folders on disk, never zipped
 
 
@@ -45,7 +47,7 @@ def shipped_files() -> list[Path]:
 
 
 def resolve_beside(name: str | Path, config_path: str | Path | None) -> Path:
-    """A file a config names (the [zenoh] config_file; can_db.resolve_dbc does the same for the DBC):
+    """A file a config names (the [zenoh] config_file; dbc.resolve_dbc does the same for the DBC):
     as given if absolute, else beside that config file, else in the shipped data (CONFIG_DIR); if
     neither holds it, the path beside the config, so a refusal names the file the reader would look for."""
     p = Path(name)
@@ -57,10 +59,6 @@ def resolve_beside(name: str | Path, config_path: str | Path | None) -> Path:
     if beside.exists() or not (CONFIG_DIR / p).exists():
         return beside
     return CONFIG_DIR / p
-
-
-class ConfigError(ValueError):
-    """A configuration problem, with the place it was found."""
 
 
 @dataclass(frozen=True)
@@ -184,10 +182,6 @@ def validate(data: dict, schema: Iterable[Section], source: str) -> dict[str, di
 
 
 MAX_CONFIG_BYTES = 1 << 20      # a config (TOML, profile CSV) larger than this is refused, not read
-
-
-class OptionError(ConfigError):
-    """A bad command-line option (named with its value): refused like a bad config, exit 2."""
 
 
 def file_kind(mode: int) -> str:
