@@ -15,7 +15,9 @@ What python-can 4.6's client needs, and this server does:
   contiguous hex string, and two spaces before ``>`` for empty data; IDs of
   3 hex digits are standard, 8 extended (the client decides by the length);
 * no error replies once in raw mode (the client's recv raises on them): a
-  malformed ``send`` (CAN FD, remote frames, bad hex) is dropped and counted;
+  malformed ``send`` (CAN FD, bad hex) is dropped and counted, and so is a
+  remote frame, under its own name (the protocol has none; python-can writes
+  one as a length with no data, which socketcand refuses);
 * clients come and go; a slow client never stalls the others: each one has a
   bounded output buffer, and frames beyond it are dropped and counted.
 
@@ -36,6 +38,8 @@ import socket
 import sys
 import threading
 import time
+
+from bridge.common.ratelog import RateLimitedLog
 
 log = logging.getLogger("depth-sim.can-hub")
 
@@ -193,7 +197,7 @@ class CanHub:
         self.port: int | None = None
         self.clients: set[_Client] = set()
         self.stats = collections.Counter()
-        self._bad_logged: set[str] = set()
+        self._warn = RateLimitedLog(log)       # per kind: at once, then at most every 10 s
         self._loop: asyncio.AbstractEventLoop | None = None
         self._server = None
         self._thread: threading.Thread | None = None
@@ -216,9 +220,7 @@ class CanHub:
 
     def _count_bad(self, kind: str, peer: str, what: bytes):
         self.stats["bad_" + kind] += 1
-        if kind not in self._bad_logged:
-            self._bad_logged.add(kind)
-            log.warning("ignored %s from %s: %r (further ones counted)", kind, peer, what)
+        self._warn.warning(kind, "ignored %s from %s: %r (counted)", kind, peer, what)
 
     def _relay(self, sender: _Client, parts: list[bytes]):
         # < send ID LEN b0 b1 ... >: ID hex (3 digits standard, 8 extended), LEN 0..8, bytes hex
@@ -227,6 +229,13 @@ class CanHub:
                 raise ValueError("too short")
             ident_s, n = parts[1].decode("ascii"), int(parts[2], 16)
             ident = int(ident_s, 16)
+            if 0 < n <= 8 and len(parts) == 3:
+                # python-can's client writes a remote frame as a length with no data; the
+                # socketcand protocol has no remote frames and socketcand refuses this as a
+                # syntax error.  Said so, by name, rather than as a malformed send.
+                self._count_bad("remote_frame", sender.peer, b" ".join(parts)[:60] +
+                                b" (a remote frame: socketcand cannot carry remote frames)")
+                return
             if not 0 <= n <= 8 or len(parts) != 3 + n:
                 raise ValueError(f"length {parts[2]!r} with {len(parts) - 3} bytes")
             data = bytes(int(b, 16) for b in parts[3:])

@@ -239,7 +239,7 @@ def test_malformed_sends_are_dropped_and_counted_without_error_replies(hub, buse
     got = recv_all(rx, 2, timeout_s=0.5)
     assert len(got) == 1 and got[0].arbitration_id == 0x124 and bytes(got[0].data) == b"\xff"
     st = hub.summary()
-    assert st["bad_send"] == 4 and st["bad_command"] == 1
+    assert st["bad_send"] == 3 and st["bad_remote_frame"] == 1 and st["bad_command"] == 1
     s.sendall(b"< send 125 0 >")                             # still connected and relaying
     got = recv_all(rx, 1, timeout_s=1.0)
     assert len(got) == 1 and got[0].arbitration_id == 0x125 and got[0].dlc == 0
