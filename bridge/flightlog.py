@@ -35,13 +35,12 @@ import json
 import logging
 import math
 import struct
-import threading
 import time
 from collections import deque
 from pathlib import Path
 
-from .logfile import NAME_TRIES, LogStream, WriteReport, describe, open_exclusive
-from .transports import TickRecord, Transport
+from .logfile import NAME_TRIES, LogStream, QueuedLog, WriteReport, open_exclusive
+from .transports import TickRecord
 
 log = logging.getLogger("depth-bridge")
 
@@ -82,8 +81,9 @@ def _encode_frame(item) -> bytes:
     return struct.pack(">Q", int(t * 1.0e6) & ~3) + buf
 
 
-class FlightLog(Transport):
+class FlightLog(QueuedLog):
     name = "flightlog"
+    label = "flight log"
 
     def __init__(self, directory: str | Path, max_bytes: int = 50_000_000, flush_s: float = 0.5,
                  fsync_s: float = 5.0):
@@ -91,25 +91,17 @@ class FlightLog(Transport):
         self.dir.mkdir(parents=True, exist_ok=True)
         self.stem = time.strftime("flight-%Y%m%d-%H%M%S", time.gmtime())
         self._claimed = False
-        self.max_bytes, self.flush_s, self.fsync_s = max_bytes, flush_s, fsync_s
+        self.max_bytes = max_bytes
         self._records: deque = deque()
         self._frames: deque = deque()
         self.queue_max = 0           # the most records + frames waiting at one drain (bounded: QUEUE_MAX each)
         self._jsonl = LogStream("jsonl", lambda i: open_exclusive(self.dir, self.stem, ".jsonl", i), max_bytes)
         self._tlog = LogStream("tlog", lambda i: open_exclusive(self.dir, self.stem, ".tlog", i), max_bytes)
-        self.report = WriteReport("flight log", [self._jsonl, self._tlog], {"jsonl": "records", "tlog": "frames"})
-        self.on_report = None        # (kind, text, severity): the daemon's event and STATUSTEXT
         self._tlog_first = False     # which stream writes first, alternated: neither gets freed space first
-        self._last_sync = time.monotonic()
-        self._writer_errors = 0
-        self._closed = False
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._writer, name="flightlog", daemon=True)
+        self._init_writer(WriteReport("flight log", [self._jsonl, self._tlog], {"jsonl": "records", "tlog": "frames"}),
+                          flush_s, fsync_s)
 
     # -- the loop's side: append only ---------------------------------------------
-    def start(self) -> None:
-        self._thread.start()
-
     def on_tick(self, rec: TickRecord) -> None:
         if len(self._records) < QUEUE_MAX:
             self._records.append(rec)
@@ -129,11 +121,6 @@ class FlightLog(Transport):
             self._frames.append((time.time() if unix_s is None else unix_s, bytes(buf)))
         else:
             self._tlog.dropped += 1
-
-    def service(self, t_s: float) -> None:
-        """The writer's reports (an outage, its end), on the loop thread: the daemon's hook sends them."""
-        if self.report.notices:
-            self.report.deliver(self.on_report)
 
     @property
     def lost(self) -> int:
@@ -201,37 +188,13 @@ class FlightLog(Transport):
             stream.write([encode(x) for x in items], sync)
         rep.end_cycle()
 
-    def _writer(self) -> None:
-        while not self._stop.wait(self.flush_s):
-            sync = time.monotonic() - self._last_sync >= self.fsync_s
-            try:
-                self._cycle(sync)
-            except Exception as e:        # a bug here must not end the writer (the queues would only fill)
-                self._writer_errors += 1
-                if self._writer_errors == 1:
-                    log.exception("flight log writer: %r", e)
-            if sync:
-                self._last_sync = time.monotonic()
+    def _queued(self) -> str:
+        return f"{len(self._records)} records and {len(self._frames)} frames"
 
-    def close(self) -> None:
-        """Stop the writer, write what is queued, close: never raises (it runs on every exit path)."""
-        if self._closed:
-            return
-        self._closed = True
-        self._stop.set()
-        if self._thread.is_alive():
-            self._thread.join(timeout=5)
-        if self._thread.is_alive():
-            # A write that does not return (a disk that stopped answering): leave the files to it.
-            n_r, n_f = len(self._records), len(self._frames)
-            self._jsonl.dropped += n_r
-            self._tlog.dropped += n_f
-            log.error("flight log: the writer is stuck in a write; %d records and %d frames not written", n_r, n_f)
-            return
-        try:
-            self._cycle(True)
-        except Exception as e:
-            log.error("flight log: the last records were not written: %s", describe(e))
-        finally:
-            self._jsonl.close()
-            self._tlog.close()
+    def _drop_queued(self) -> None:
+        self._jsonl.dropped += len(self._records)
+        self._tlog.dropped += len(self._frames)
+
+    def _close_streams(self) -> None:
+        self._jsonl.close()
+        self._tlog.close()

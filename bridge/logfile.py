@@ -12,6 +12,11 @@ control loop's: the loop only appends to bounded in-memory queues.
   a failed write are counted as lost, never retried (a full disk must not turn
   into an ever-growing backlog).  A file is opened only when there is a unit
   to write into it, and one that a failed first write left empty is removed.
+- ``QueuedLog`` is the part both logs share: the loop appends to bounded
+  queues, a writer thread drains them every ``flush_s``, the outage notices
+  are delivered on the loop thread, and ``close`` writes what is queued
+  without ever raising.  A log says how to drain (``_cycle``), what is
+  queued (``_queued``) and how to count it lost (``_drop_queued``).
 - ``WriteReport`` watches a log's streams and queues one notice when the
   first of them fails and one when they write again, with what was lost in
   between; the log's owner delivers the notices on the loop thread.
@@ -21,10 +26,13 @@ from __future__ import annotations
 import errno
 import logging
 import os
+import threading
 import time
 from collections import deque
 from pathlib import Path
 from typing import Callable
+
+from .transports import Transport
 
 log = logging.getLogger("depth-bridge")
 
@@ -290,3 +298,80 @@ class WriteReport:
                     report(kind, text, sev)
                 except Exception as e:       # a report that fails must not stop the loop
                     log.error("%s: report %s not delivered: %r", self.what, kind, e)
+
+
+class QueuedLog(Transport):
+    """A log the loop appends to and a writer thread drains (see the module's docstring).
+
+    A subclass calls ``_init_writer`` from its constructor and defines ``_cycle(sync)`` (one
+    drain of its queues into its streams), ``_queued()`` (how many units wait, for the stuck
+    writer's message), ``_drop_queued()`` (count them lost) and ``_close_streams()``.
+    ``label`` names the log in messages ("trace", "flight log")."""
+
+    label = "log"
+
+    def _init_writer(self, report: "WriteReport", flush_s: float, fsync_s: float | None = None) -> None:
+        self.report = report
+        self.on_report = None        # (kind, text, severity): the daemon's event and STATUSTEXT
+        self.flush_s, self.fsync_s = flush_s, fsync_s
+        self._last_sync = time.monotonic()
+        self._writer_errors = 0
+        self._closed = False
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._writer, name=self.name, daemon=True)
+
+    # -- the loop's side ----------------------------------------------------------------
+    def start(self) -> None:
+        self._thread.start()
+
+    def service(self, t_s: float) -> None:
+        """The writer's reports (an outage, its end), on the loop thread: the daemon's hook sends them."""
+        if self.report.notices:
+            self.report.deliver(self.on_report)
+
+    # -- what a log defines ---------------------------------------------------------------
+    def _cycle(self, sync: bool) -> None:
+        raise NotImplementedError
+
+    def _queued(self) -> str:
+        raise NotImplementedError
+
+    def _drop_queued(self) -> None:
+        raise NotImplementedError
+
+    def _close_streams(self) -> None:
+        raise NotImplementedError
+
+    # -- the writer thread --------------------------------------------------------------
+    def _writer(self) -> None:
+        while not self._stop.wait(self.flush_s):
+            sync = self.fsync_s is not None and time.monotonic() - self._last_sync >= self.fsync_s
+            try:
+                self._cycle(sync)
+            except Exception as e:       # a bug here must not end the writer (the queues would only fill)
+                self._writer_errors += 1
+                if self._writer_errors == 1:
+                    log.exception("%s writer: %r", self.label, e)
+            if sync:
+                self._last_sync = time.monotonic()
+
+    def close(self) -> None:
+        """Stop the writer, write what is queued, close: never raises (it runs on every exit path)."""
+        if self._closed:
+            return
+        self._closed = True
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=5)
+        if self._thread.is_alive():
+            # A write that does not return (a disk that stopped answering): leave the files to it.
+            waiting = self._queued()
+            self._drop_queued()
+            log.error("%s: the writer is stuck in a write; %s not written", self.label, waiting)
+            return
+        try:
+            self._cycle(True)
+        except Exception as e:
+            log.error("%s: the last records were not written: %s", self.label, describe(e))
+        finally:
+            self._close_streams()
