@@ -17,6 +17,13 @@ alpha1/k = 12.5 g; and for the integrating one, which holds 0..350 g,
 the nominal design (Table 1, model M 66 kg, beta 15.8): the grid asks how
 each copes with a vehicle it was not tuned for.
 
+Beside that grid, whose plants have the paper's ideal actuators, the
+default vehicle flies with imperfect ones (``imperfect_cells``: a thruster
+dead band, weaker upward thrust, a thrust lag, depth-dependent ballast
+flows with a pump start delay, and all of them, also with the noisy
+sensor); the report judges those cells apart and reads what each
+imperfection costs against the same cell with ideal actuators.
+
 Figures per cell (error = setpoint - depth; "steady window": the last 50 s
 of the profile, the second half of the trim run):
 
@@ -60,10 +67,12 @@ from __future__ import annotations
 from pathlib import Path
 
 from controller.presets import PRESETS as CONTROLLERS      # the names --controllers accepts
+from controller.presets import RECOMMENDED
 from . import study_report
-from .study_grid import Cell, make_grid, run_grid
+from .study_grid import CONFIGURED, Cell, actuator_keys, imperfect_cells, make_grid, run_grid
 
-__all__ = ["CONTROLLERS", "make_grid", "run_grid", "write_report"]
+__all__ = ["CONFIGURED", "CONTROLLERS", "RECOMMENDED", "actuator_keys", "imperfect_cells", "make_grid", "run_grid",
+           "write_report"]
 
 
 def write_report(out: Path, grid: dict, controllers, cells: list[Cell], wall_s: float, full: bool,

@@ -16,11 +16,14 @@ from .plant import HeavePlant, PlantState, VehicleParams
 
 @dataclass(frozen=True)
 class Scenario:
+    """One of the paper's runs.  ``net_buoyancy_kg`` is the scenario's own offset: the paper's
+    runs are defined by it (neutral, 5 g light), so it is what the run flies unless asked
+    otherwise (``run(offset_from="vehicle")``); None: the vehicle file's."""
     name: str
     description: str
     duration_s: float
     initial_depth_m: float
-    net_buoyancy_kg: float
+    net_buoyancy_kg: float | None
     allocation: str
     setpoint: Callable[[float], float]
 
@@ -37,13 +40,42 @@ SCENARIOS: dict[str, Scenario] = {
 }
 
 
+OFFSET_FROM = ("scenario", "vehicle")
+DEFAULT_NET_BUOYANCY_KG = VehicleParams().net_buoyancy_kg       # a vehicle file that does not set one
+
+
 @dataclass
 class RunResult:
     scenario: str
     trace: dict[str, np.ndarray]
     figures: dict[str, float]
-    vehicle: VehicleParams
+    vehicle: VehicleParams                 # as flown: its net_buoyancy_kg is the offset used
     controller: ControllerParams
+    net_buoyancy_source: str = "scenario"  # where vehicle.net_buoyancy_kg came from: OFFSET_FROM
+
+
+def scenario_offset(scn: Scenario, vp: VehicleParams, offset_from: str = "scenario") -> tuple[float, str]:
+    """The net buoyancy a run flies and where it comes from ("scenario" or "vehicle").
+
+    The scenario's own offset by default (the paper's runs are defined by it);
+    the vehicle's (its file's [vehicle] net_buoyancy_kg) with offset_from =
+    "vehicle", or when the scenario defines none.
+    """
+    if offset_from not in OFFSET_FROM:
+        raise ValueError(f"offset_from {offset_from!r} is not one of {OFFSET_FROM}")
+    if offset_from == "vehicle" or scn.net_buoyancy_kg is None:
+        return vp.net_buoyancy_kg, "vehicle"
+    return scn.net_buoyancy_kg, "scenario"
+
+
+def offset_note(scn: Scenario, vp: VehicleParams, offset_from: str = "scenario") -> str | None:
+    """A sentence for the user when the scenario's offset replaces one the vehicle file sets
+    (a value other than the default and other than the scenario's); None otherwise."""
+    kg, source = scenario_offset(scn, vp, offset_from)
+    if source != "scenario" or vp.net_buoyancy_kg in (DEFAULT_NET_BUOYANCY_KG, kg):
+        return None
+    return (f"the vehicle file sets [vehicle] net_buoyancy_kg = {vp.net_buoyancy_kg:g} kg; scenario {scn.name} "
+            f"flies its own {kg:g} kg (the paper's run); --offset-from vehicle flies the file's")
 
 
 def closed_loop(ctrl, plant: HeavePlant, setpoint: Callable[[float], float], n_ticks: int, dt_s: float,
@@ -82,16 +114,18 @@ def closed_loop(ctrl, plant: HeavePlant, setpoint: Callable[[float], float], n_t
 
 
 def run(scn: Scenario, vp: VehicleParams, cp: ControllerParams, substeps: int = 5,
-        duration_s: float | None = None) -> RunResult:
-    """Fly a scenario (closed_loop) with the vehicle and the controller given."""
-    vp = vp.with_(net_buoyancy_kg=scn.net_buoyancy_kg)
+        duration_s: float | None = None, offset_from: str = "scenario") -> RunResult:
+    """Fly a scenario (closed_loop) with the vehicle and the controller given, at the offset
+    ``scenario_offset`` gives (the result records it and its source)."""
+    kg, source = scenario_offset(scn, vp, offset_from)
+    vp = vp.with_(net_buoyancy_kg=kg)
     cp = cp.with_(allocation=scn.allocation)
     ctrl = make_controller(cp)                 # the paper's, or the options a config selects
     plant = HeavePlant(vp, PlantState(depth_m=scn.initial_depth_m), substeps=substeps)
     dt = 1.0 / cp.rate_hz
     n = int(round((duration_s or scn.duration_s) * cp.rate_hz))
     trace = closed_loop(ctrl, plant, scn.setpoint, n, dt)
-    return RunResult(scn.name, trace, figures(trace, dt, vp.alpha2_n), vp, cp)
+    return RunResult(scn.name, trace, figures(trace, dt, vp.alpha2_n), vp, cp, source)
 
 
 def write_csv(result: RunResult, path) -> None:

@@ -45,7 +45,7 @@ def goal_checks(results, candidate: str) -> list[dict]:
             continue
         c, f = r["cell"], r["figures"]
         row = {"key": c["key"], "scenario": c["scenario"], "tank_model": c["tank_model"],
-               "paper_stable": stable.get(c["key"], True)}
+               "actuators": c.get("actuators", "ideal"), "paper_stable": stable.get(c["key"], True)}
         if c["scenario"] == "profile":
             paper = idx[("paper", c["key"])]["figures"]
             thr = idx[("thrusters-only", c["key"])]["figures"]

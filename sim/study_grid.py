@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import zlib
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from multiprocessing import get_context
 
 import numpy as np
@@ -30,6 +30,7 @@ class Cell:
     offset_kg: float = 0.0        # net buoyancy at the start: trim_kg - initial tank (> 0: light)
     noise_m: float = 0.0
     delay_s: float = 0.0
+    actuators: str = "ideal"      # a name of ACTUATOR_SETS: the plant's actuator imperfections
 
     @property
     def initial_tank_kg(self) -> float:
@@ -58,17 +59,81 @@ class Cell:
 
     @property
     def key(self) -> str:
+        # ideal actuators: no suffix, so the cells of the ideal grid keep their keys (and their noise seeds)
         return (f"{self.scenario}/{self.tank_model}/M{self.mass_kg:g}/b{self.damping_n_s_m:g}/"
                 f"trim{self.trim_kg * 1000:g}g/off{self.offset_kg * 1000:+g}g/n{self.noise_m * 1000:g}mm/"
-                f"d{self.delay_s:g}s")
+                f"d{self.delay_s:g}s" + ("" if self.actuators == "ideal" else f"/a-{self.actuators}"))
 
     def vehicle(self) -> VehicleParams:
         return VehicleParams(mass_inertial_kg=M_INERTIAL_KG, mass_added_kg=self.mass_kg - M_INERTIAL_KG,
                              damping_n_s_m=self.damping_n_s_m, net_buoyancy_kg=self.trim_kg,
-                             tank_model=self.tank_model)
+                             tank_model=self.tank_model, **ACTUATOR_SETS[self.actuators])
+
+    @property
+    def ideal_counterpart(self) -> "Cell":
+        """The same cell with ideal actuators (in the grid whenever this one is in imperfect_cells)."""
+        return replace(self, actuators="ideal")
 
     def setpoint(self, t_s: float) -> float:
         return paper_profile(t_s) if self.scenario == "profile" else 5.0
+
+
+# Named "imperfect actuator" vehicles: VehicleParams fields over the ideal actuators of eqs.
+# (27)-(30) (sim/plant.py says what each does).  One imperfection at a time, then all together.
+_ALPHA2_N = VehicleParams().alpha2_n
+ACTUATOR_SETS: dict[str, dict] = {
+    "ideal": {},
+    "dead-band": {"thruster_dead_band_pct": 15.0},                     # a PWM of 10 % gives no force
+    "asymmetric": {"thrust_up_n_per_pct": 0.7 * _ALPHA2_N},            # up (reverse) at 70 % of down
+    "lag": {"thruster_lag_s": 0.3},
+    "ballast": {"inflow_gain_1_m": 0.1, "outflow_loss_1_m": 0.06, "pump_delay_s": 2.0},
+}
+ACTUATOR_SETS["all"] = {k: v for name in ("dead-band", "asymmetric", "lag", "ballast")
+                        for k, v in ACTUATOR_SETS[name].items()}
+ACTUATOR_SET_DESCRIPTIONS = {
+    "ideal": "eqs. (27)-(30): force alpha2 pwm at once, flow alpha1 at any depth",
+    "dead-band": "thruster dead band 15 %: the 10 % PWM step gives no force, 20 % gives alpha2 x 20",
+    "asymmetric": "upward thrust 0.7 x alpha2 per percent (a propeller in reverse), downward alpha2",
+    "lag": "the thrust follows the command through a 0.3 s first-order lag",
+    "ballast": "valve inflow alpha1 (1 + 0.1/m z), pump outflow alpha1 (1 - 0.06/m z), "
+               "and the pump starts 2 s after each eject command (at 5 m: 1.5 and 0.7 x alpha1)",
+    "all": "all four together",
+}
+
+# Why each set costs what it does: what the controller's model of the actuators (alpha2 per PWM
+# percent at once, alpha1 per ballast command at any depth) does not know.
+ACTUATOR_SET_WHY = {
+    "dead-band": "the controller's PWM quantiser emits 10 % steps, which the dead band turns into no force: "
+                 "the small demands that the sigma-delta quantiser averages out of 10 % pulses vanish, the loop "
+                 "waits for a 20 % pulse, and the thrusters chatter (the commanded impulse grows) or the hold "
+                 "limit-cycles; the identifier and the model filter read the missing force as a wandering offset. "
+                 "The study's thrust figures are the commanded PWM x alpha2, so a steady command inside the dead "
+                 "band counts as thrust though it gives none. A PWM step above the dead band, "
+                 "`[actuators] pwm_step_pct = 20`, makes every command the controller emits give force: that is "
+                 "the row `+configured`",
+    "asymmetric": "upward thrust is weaker than the controller's alpha2: a climb is asked for more PWM; the PI "
+                  "and the identifier take up the gain error",
+    "lag": "the lag is three control ticks: it costs the loop phase, and the thrust arrives late at a ramp's ends",
+    "ballast": "the controller's tank model moves alpha1 per command in either direction, at any depth and at "
+               "once, and the applied allocation credits the tank with what that model says it moved; with the "
+               "inflow growing with depth, the outflow falling and a pump that moves nothing in its first 2 s "
+               "(the quantiser's eject pulses are shorter), the tank settles off the trim by what the model got "
+               "wrong: on an integrating tank the thrusters hold the difference for ever, on a leaky one the "
+               "valve's duty changes. No [controller] key describes these flows: the controller's tank model "
+               "would need the valve's and the pump's rates at depth and the pump's delay",
+    "all": "the dead band's and the ballast's costs together",
+}
+CONFIGURED = "+configured"     # a preset with the [actuators] keys an integrator sets for the cell's actuators
+
+
+def actuator_keys(cell: "Cell") -> dict:
+    """The controller's [actuators] keys an integrator sets for the cell's actuators, as far as the
+    controller has keys for them: a PWM step above the thrusters' dead band (a divisor of the
+    100 % full scale), so that every nonzero command gives force.  {} for the ideal actuators."""
+    dead_band = ACTUATOR_SETS[cell.actuators].get("thruster_dead_band_pct", 0.0)
+    if dead_band <= 0.0:
+        return {}
+    return {"pwm_step_pct": next(step for step in (10, 20, 50, 100) if step > dead_band)}
 
 
 DEFAULT_VEHICLE = (66.0, 15.8)
@@ -100,16 +165,37 @@ def make_grid(full: bool = False) -> list[Cell]:
     return cells
 
 
+def imperfect_cells() -> list[Cell]:
+    """The default vehicle (M 66 kg, beta 15.8) with each set of ACTUATOR_SETS but the ideal one,
+    both tanks, the paper's profile and the 5 g trim light and heavy, the ideal sensor; and with
+    every imperfection at once, also the noisy sensor.  Each cell's ideal counterpart is in
+    make_grid(), default or full, so what an imperfection costs is read against it."""
+    m, b = DEFAULT_VEHICLE
+    trim_kg, offsets = SMALL_TRIM
+    cells: list[Cell] = []
+    for name in ACTUATOR_SETS:
+        if name == "ideal":
+            continue
+        sensors = ((0.0, 0.0), NOISY) if name == "all" else ((0.0, 0.0),)
+        for tank in ("leaky", "integrating"):
+            for noise, delay in sensors:
+                cells.append(Cell("profile", m, b, tank, noise_m=noise, delay_s=delay, actuators=name))
+                for off in offsets:
+                    cells.append(Cell("trim", m, b, tank, trim_kg, off, noise, delay, actuators=name))
+    return cells
+
+
 # --- one run --------------------------------------------------------------------------------
 
 def cell_sensor(cell: Cell, n_ticks: int, rate_hz: float):
     """The depth the controller reads in this cell: the true depth ``delay_s`` old (the initial
     depth until then) plus white noise of ``noise_m`` (seeded by the cell, so every controller
-    reads the same noise); None for the ideal sensor."""
+    reads the same noise, and a cell with imperfect actuators the noise of its ideal counterpart);
+    None for the ideal sensor."""
     lag = int(round(cell.delay_s * rate_hz))
     if lag == 0 and cell.noise_m <= 0.0:
         return None
-    rng = np.random.default_rng(zlib.crc32(cell.key.encode()))
+    rng = np.random.default_rng(zlib.crc32(cell.ideal_counterpart.key.encode()))
     noise = (cell.noise_m * rng.standard_normal(n_ticks)).tolist() if cell.noise_m > 0.0 else None
     z0 = cell.initial_depth_m
     past = [z0] * (lag + 1)          # ring of true depths for the delay
@@ -136,10 +222,15 @@ def simulate(name: str, cell: Cell, keep_trace: bool = False, rate_hz: float = 1
 
     The controller is built with the nominal design (the vehicle it was not
     tuned for is the cell's), told the tank model and the sensor's delay as
-    an integrator would configure them.
+    an integrator would configure them; a name ending in CONFIGURED is the
+    preset also told the cell's actuators (``actuator_keys``).
     """
-    cp = preset_params(name, cell.tank_model, cell.initial_tank_kg, ControllerParams(rate_hz=rate_hz),
+    configured = name.endswith(CONFIGURED)
+    preset = name[:-len(CONFIGURED)] if configured else name
+    cp = preset_params(preset, cell.tank_model, cell.initial_tank_kg, ControllerParams(rate_hz=rate_hz),
                        cell.delay_s)
+    if configured:
+        cp = cp.with_(**actuator_keys(cell))
     ctrl = make_controller(cp)
     plant = HeavePlant(cell.vehicle(), PlantState(depth_m=cell.initial_depth_m, tank_kg=cell.initial_tank_kg),
                        substeps=substeps)
@@ -159,7 +250,13 @@ def _job(args):
 # --- the grid -------------------------------------------------------------------------------
 
 def is_default_vehicle(cell: Cell) -> bool:
-    return (cell.mass_kg, cell.damping_n_s_m) == DEFAULT_VEHICLE and cell.noise_m == 0.0 and cell.delay_s == 0.0
+    return ((cell.mass_kg, cell.damping_n_s_m) == DEFAULT_VEHICLE and cell.noise_m == 0.0 and cell.delay_s == 0.0
+            and cell.actuators == "ideal")
+
+
+def keep_default_traces(cell: Cell) -> bool:
+    """The traces the report's figures draw: the default vehicle's, and its cells with every imperfection."""
+    return is_default_vehicle(cell) or (cell.actuators == "all" and cell.noise_m == 0.0)
 
 
 def cell_of(row_cell: dict) -> Cell:
@@ -167,7 +264,7 @@ def cell_of(row_cell: dict) -> Cell:
     return Cell(**{k: row_cell[k] for k in Cell.__dataclass_fields__})
 
 
-def run_grid(cells: list[Cell], controllers: list[str], workers: int = 2, keep_traces=is_default_vehicle,
+def run_grid(cells: list[Cell], controllers: list[str], workers: int = 2, keep_traces=keep_default_traces,
              progress=None, needs=None) -> dict:
     """Every controller in every cell (or, with ``needs(name, cell)``, where it says so).
     Returns {"results": [...], "traces": {(name, key): trace}}."""

@@ -8,6 +8,7 @@ import numpy as np
 from controller.presets import RECOMMENDED
 from .plot import plot_traces
 from .study_goal import index
+from .study_grid import CONFIGURED
 
 TRACE_SET = ("paper", "thrusters-only", "ardusub", "scheduled", "preview")
 
@@ -21,26 +22,33 @@ def plot_all(out: Path, grid: dict, controllers) -> list[str]:
     files = []
     results, traces = grid["results"], grid["traces"]
     shown = [c for c in TRACE_SET if c in controllers] or list(controllers)[:5]
-    # traces side by side, default vehicle
-    for scenario in ("profile", "trim"):
-        for tank in ("leaky", "integrating"):
-            keys = sorted({k for (n, k) in traces if k.startswith(f"{scenario}/{tank}/")})
-            if scenario == "trim":
-                keys = [k for k in keys if "/off+" in k] or keys     # light at the start, as in the paper
-            if not keys:
-                continue
-            key = keys[0]
-            name = f"traces_{scenario}_{tank}.png"
-            plot_traces([(c, traces[(c, key)]) for c in shown if (c, key) in traces], out / name,
-                        f"{scenario}, {tank} tank, default vehicle ({key})")
-            files.append(name)
+    # traces side by side, default vehicle: ideal actuators, then every imperfection at once
+    for actuators, suffix, label in (("", "", "default vehicle"),
+                                     ("/a-all", "_imperfect", "default vehicle, every actuator imperfection")):
+        for scenario in ("profile", "trim"):
+            for tank in ("leaky", "integrating"):
+                keys = sorted({k for (n, k) in traces if k.startswith(f"{scenario}/{tank}/")
+                               and (k.endswith(actuators) if actuators else "/a-" not in k)})
+                if scenario == "trim":
+                    keys = [k for k in keys if "/off+" in k] or keys     # light at the start, as in the paper
+                if not keys:
+                    continue
+                key = keys[0]
+                name = f"traces_{scenario}_{tank}{suffix}.png"
+                # with imperfect actuators: also the recommended set configured for them, if flown
+                who = shown if not actuators else [c for c in shown if c != "scheduled"] + sorted(
+                    {n for (n, k) in traces if k == key and n.endswith(CONFIGURED)})
+                plot_traces([(c, traces[(c, key)]) for c in who if (c, key) in traces], out / name,
+                            f"{scenario}, {tank} tank, {label} ({key})")
+                files.append(name)
     # maps over M x beta (ideal sensor)
     rec = RECOMMENDED if RECOMMENDED in controllers else list(controllers)[-1]
     idx = index(results)
 
     def grid_of(scenario, tank, value):
         cells = [r["cell"] for r in results if r["controller"] == rec and r["cell"]["scenario"] == scenario
-                 and r["cell"]["tank_model"] == tank and r["cell"]["noise_m"] == 0.0 and r["cell"]["delay_s"] == 0.0]
+                 and r["cell"]["tank_model"] == tank and r["cell"]["noise_m"] == 0.0 and r["cell"]["delay_s"] == 0.0
+                 and r["cell"].get("actuators", "ideal") == "ideal"]
         ms = sorted({c["mass_kg"] for c in cells})
         bs = sorted({c["damping_n_s_m"] for c in cells})
         a = np.full((len(ms), len(bs)), np.nan)
