@@ -41,6 +41,86 @@ def cmd_run(args) -> int:
     return d.run()
 
 
+def commission_config(args):
+    """The config and the plan of `depth-bridge commission`: run's checks, then the [commission] section
+    (with the keys of --plan FILE in place of the config's), checked against the rest of the config."""
+    from .commission import plan_from_config
+    cfg = checked_config(args)
+    src = str(args.config)
+    if args.plan:
+        from .common.config import load_toml, validate
+        from .daemon_config import COMMISSION
+        doc = load_toml(args.plan)
+        given = doc.get("commission") if isinstance(doc.get("commission"), dict) else {}
+        checked = validate(doc, (COMMISSION,), str(args.plan))["commission"]
+        cfg.raw["commission"].update({k: checked[k] for k in given})
+        src = f"{args.config} with --plan {args.plan}"
+    return cfg, plan_from_config(cfg, src)
+
+
+def cmd_commission(args) -> int:
+    cfg, plan = commission_config(args)
+    from .commission import Commission
+    cm = Commission(plan)
+    total = cm.schedule.total_s
+    if args.show_plan:
+        print(f"{args.config}: commissioning plan, band {plan.depth_min_m:g}..{plan.depth_max_m:g} m, settle at "
+              f"{cm.setpoint_m:g} m first")
+        print(f"{'start':>10}  {'length':>8}  {'phase':<16} commands")
+        print("\n".join(cm.schedule.table()))
+        print(f"{total:.1f} s of mission time after the settle")
+        return 0
+    if not (args.log_dir if args.log_dir is not None else cfg["log"]["dir"]):
+        raise OptionError(f"commission needs a flight log (the identification reads it): set [log] dir in "
+                          f"{args.config} or give --log-dir DIR")
+    if args.plot:
+        from .daemon_config import file_problem
+        why = file_problem(args.plot)
+        if why:
+            raise OptionError(f"--plot {args.plot!r}: {why}; allowed: a writable file in a directory that exists")
+    from .daemon import Daemon
+    logging.getLogger("depth-bridge").info(
+        "commissioning: band %g..%g m, settle at %g m, then %d phases, %.0f s", plan.depth_min_m,
+        plan.depth_max_m, cm.setpoint_m, len(cm.schedule.phases), total)
+    d = Daemon(cfg, speedup=args.speedup, lockstep=args.lockstep, duration_s=args.duration,
+               trace_path=args.trace, log_dir=args.log_dir, stats_path=args.stats, commission=cm)
+    rc = d.run()
+    files = [str(d.flightlog.dir / f) for f in d.flightlog.counters()["files"]]
+    logs = "flight log " + (", ".join(files) if files else "(nothing written)")
+    if args.trace:
+        logs += f", trace {args.trace}"
+    if args.plot and files:
+        try:
+            _plot_flight([f for f in files if f.endswith(".jsonl")], args.plot, cm)
+            logs += f", plot {args.plot}"
+        except (OSError, ValueError) as e:     # the flight is over and logged: a plot that fails says so
+            logging.getLogger("depth-bridge").error("--plot %s: not drawn: %s", args.plot, e)
+    print(f"depth-bridge commission: {cm.summary()}; {logs}", flush=True)
+    return rc
+
+
+def _plot_flight(jsonl_files: list[str], path: str, cm) -> None:
+    """A PNG of the flight, read back from its flight log: depth and setpoint, the controller's force
+    (a gap where the excitation flew), the PWM and ballast commands (bridge/common/plotting.py)."""
+    import json
+    from .common.plotting import plot_panels
+    keys = ("t_s", "setpoint_m", "depth_m", "u_c_n", "pwm_cmd", "ballast_cmd")
+    tr = {k: [] for k in keys}
+    for name in jsonl_files:
+        with open(name) as f:
+            for line in f:
+                try:
+                    r = json.loads(line)
+                except ValueError:
+                    continue                     # a line cut by a disk that filled (bridge/flightlog.py)
+                if r.get("type") == "tick":
+                    for k in keys:
+                        tr[k].append(math.nan if r.get(k) is None else r[k])
+    plot_panels([(f"band {cm.plan.depth_min_m:g}..{cm.plan.depth_max_m:g} m", tr)], path,
+                f"depth-bridge commission: {cm.result or 'not finished'}",
+                ballast_panel=("u_c_n", 1.0, "controller force u_c [N]"), time_label="mission time [s]")
+
+
 def cmd_check(args) -> int:
     cfg = checked_config(args)
     if cfg.can_map is not None:                 # the CAN bus: opened (handshake included) and closed again
@@ -112,6 +192,13 @@ def build_parser() -> argparse.ArgumentParser:
     c = sub.add_parser("check", parents=[opts],
                        help="check a config file, its endpoints and what a run with these options writes, then exit")
     c.set_defaults(func=cmd_check)
+    m = sub.add_parser("commission", parents=[opts],
+                       help="fly the commissioning manoeuvre ([commission]: a settle, thrust steps, PRBS, a ballast "
+                            "cycle, a hold) in its depth band with every failsafe on, log it, then exit")
+    m.add_argument("--plan", help="TOML file whose [commission] keys replace the config's")
+    m.add_argument("--show-plan", action="store_true", help="print the plan's phases and exit without flying")
+    m.add_argument("--plot", metavar="PNG", help="at the end, draw the flight (from its flight log) into this PNG")
+    m.set_defaults(func=cmd_commission)
     i = sub.add_parser("init", help="copy the shipped configs (daemon, vehicle, DBC, Zenoh json5, systemd unit) "
                                     "into DIR for editing, then exit")
     i.add_argument("dir", metavar="DIR", help="folder to write them to (made if missing), e.g. /etc/depth-bridge")

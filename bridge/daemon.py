@@ -106,17 +106,17 @@ class Daemon:
 
     def __init__(self, cfg: DaemonConfig, *, speedup: float = 1.0, lockstep: bool = False,
                  duration_s: float | None = None, trace_path: str | None = None, log_dir: str | None = None,
-                 stats_path: str | None = None):
+                 stats_path: str | None = None, commission=None):
         # One daemon per vehicle: the lock first, before any socket is opened.
         self._instance = InstanceLock(vehicle_key(cfg))
         self._instance.acquire()
         try:
-            self._build(cfg, speedup, lockstep, duration_s, trace_path, log_dir, stats_path)
+            self._build(cfg, speedup, lockstep, duration_s, trace_path, log_dir, stats_path, commission)
         except BaseException:
             self._instance.release()
             raise
 
-    def _build(self, cfg, speedup, lockstep, duration_s, trace_path, log_dir, stats_path) -> None:
+    def _build(self, cfg, speedup, lockstep, duration_s, trace_path, log_dir, stats_path, commission) -> None:
         self.cfg = cfg
         self.stats_path = stats_path
         self.clock = Clock(speedup)
@@ -125,6 +125,11 @@ class Daemon:
         self.period_s = 1.0 / cfg.controller.rate_hz
         self.ctrl = make_controller(cfg.controller)
         self.setpoint = Setpoint(cfg)
+        # A commissioning manoeuvre (bridge/commission.py), or None: its excitation replaces the
+        # controller's output where the controller would fly; the controller flies the band's middle.
+        self.commission = commission
+        if commission is not None:
+            self.setpoint.set_external(commission.setpoint_m)
         d = cfg["depth"]
         self.validator = DepthValidator(d["min_m"], d["max_m"], d["max_rate_m_s"], d["timeout_s"])
         self.failsafes = Failsafes(cfg.failsafe)
@@ -263,6 +268,9 @@ class Daemon:
         the events say at most one of each kind a second (SETPOINT_EVENT_S),
         with a count of the ones held back."""
         sp = self.setpoint
+        if self.commission is not None:
+            return self._refuse_setpoint(depth_m, origin, f"setpoint from {origin} refused: a commissioning "
+                                                          f"manoeuvre is flying (only a shore hold, which stops it)")
         if sp.source != origin:
             return self._refuse_setpoint(depth_m, origin,
                                          f"setpoint from {origin} ignored: [setpoint] source is {sp.source}")
@@ -306,6 +314,11 @@ class Daemon:
             if z > limit:
                 return self._refuse_shore("out_of_range", f"depth_m = {z:g}: deeper than the max-depth "
                                                           f"failsafe [failsafe] max_depth_m = {limit:g}", z)
+        elif name == "hold" and self.commission is not None:
+            # Commissioning: a hold stops the manoeuvre; the daemon then stops to neutral.
+            self.commission.stop(t_s, f"shore hold from {origin}")
+            self._commission_news()
+            return CommandResult(True, "ok: commissioning stopped, neutral", self.last_setpoint_m)
         elif name == "hold":
             s = self.validator.latest
             if s is None or t_s - s.t_s > self.cfg["depth"]["timeout_s"]:
@@ -668,6 +681,10 @@ class Daemon:
         trim = (action == HOLD and self.cfg["ballast"]["trim_when_disarmed"] and usable
                 and self.failsafes.active["vehicle_disarmed"] and not self.failsafes.active["pilot_override"])
         control = trim or (usable and self._source_ready and action not in ("neutral", "surface", HOLD))
+        excite = None
+        if self.commission is not None:
+            excite = self.commission.tick(t_s, depth, control and not trim)
+            self._commission_news()
         if self.mission_t0 is None and control:
             # The mission (a profile's t = 0) starts when the daemon first has the vehicle:
             # a valid sample, the source checked, the vehicle armed in a direct-heave mode.
@@ -685,6 +702,11 @@ class Daemon:
             out = None
             if self.held_since_s is None:
                 self.held_since_s = t_s            # the controller is frozen from here: not stepped
+        elif excite is not None:
+            ballast, pwm = excite                  # the commissioning excitation, open loop
+            out = None
+            if self.held_since_s is None:
+                self.held_since_s = t_s            # frozen meanwhile, and resumed as after a hold
         else:
             if self.held_since_s is not None:
                 self._resume(t_s)
@@ -714,6 +736,16 @@ class Daemon:
                              self.node.autopilot.describe() if self.node is not None else None)
             for t in self._tick_listeners:
                 t.on_tick(rec)
+
+    def _commission_news(self) -> None:
+        """The commissioning manoeuvre's events, logged and sent; once it is done, the daemon stops."""
+        cm = self.commission
+        for kind, text, severity in cm.take_events():
+            log.log(logging.WARNING if severity == "warning" else logging.INFO, "%s", text)
+            self.event(kind, text, severity)
+        if cm.done and self.running:
+            self.running = False
+            self.stop_reason = f"commissioning {cm.result}"
 
     def _sd_status(self) -> str:
         """systemd's STATUS= line: the failsafe action and its causes, the depth, the setpoint."""
@@ -852,9 +884,13 @@ class Daemon:
             # Then hand the thrust channels back.  ArduSub keeps an expired override's last value
             # (neutral, just sent); releasing makes the autopilot's own inputs count again.
             self.actuators.release()
-        except Exception as e:          # still exit: see README, "Beside ArduSub", for what the autopilot does
+        except Exception as e:          # still exit: docs/ardusub.md says what the autopilot does then
             log.error("could not send the neutral commands: %r", e)
         try:
+            if self.commission is not None and not self.commission.done:
+                last_t = max(0, self.ticks - 1 + self.skipped_ticks) * self.period_s   # the last tick's time
+                self.commission.stop(last_t, self.stop_reason or "exit")
+                self._commission_news()
             self._heartbeat(mavlink.MAV_STATE_POWEROFF)
             self.event("stop", f"depth-bridge stopped ({self.stop_reason or 'exit'}): neutral", "notice")
         except Exception as e:

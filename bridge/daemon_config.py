@@ -23,8 +23,10 @@ MAVLINK = Section("mavlink", (
     Key("gcs_endpoint", str, "", doc="optional second link for a ground station (\"\": none)"),
     Key("system_id", int, 255, 1, 255, doc="ArduSub honours RC overrides only from SYSID_MYGCS (255)"),
     Key("component_id", int, 191, 1, 255, doc="MAV_COMP_ID_ONBOARD_COMPUTER"),
-    Key("autopilot_system_id", int, 1, 1, 255),
-    Key("autopilot_component_id", int, 1, 0, 255),
+    Key("autopilot_system_id", int, 1, 1, 255,
+        doc="system id of the autopilot whose heartbeats and depth are read (its SYSID_THISMAV)"),
+    Key("autopilot_component_id", int, 1, 0, 255,
+        doc="its component id (1: the autopilot; 0: any component of that system)"),
     Key("signing_key_file", str, "", doc="MAVLink 2 signing key (64 hex digits or a passphrase), mode 600 (\"\": off)"),
     Key("accept_unsigned_telemetry", bool, True,
         doc="with a key: still accept unsigned telemetry (heartbeats, depth); commands must always be signed"),
@@ -49,12 +51,17 @@ MAVLINK = Section("mavlink", (
 ))
 
 DEPTH = Section("depth", (
-    Key("source", str, "SCALED_PRESSURE2", choices=DEPTH_SOURCES),
+    Key("source", str, "SCALED_PRESSURE2", choices=DEPTH_SOURCES,
+        doc="where the depth comes from: a MAVLink message of the autopilot, or the CAN DEPTH frame"),
     Key("system_id", int, 1, 1, 255, doc="sender of the depth messages"),
-    Key("component_id", int, 1, 0, 255),
-    Key("surface_pressure_hpa", float, 1013.25, 800.0, 1200.0),
-    Key("water_density_kg_m3", float, 1025.0, 990.0, 1050.0),
-    Key("g_m_s2", float, 9.81, 9.7, 9.9),
+    Key("component_id", int, 1, 0, 255,
+        doc="component id of the depth messages' sender (0: any component of system_id)"),
+    Key("surface_pressure_hpa", float, 1013.25, 800.0, 1200.0,
+        doc="absolute pressure at the surface, for depth from pressure (see surface_pressure_from_vehicle)"),
+    Key("water_density_kg_m3", float, 1025.0, 990.0, 1050.0,
+        doc="water density for depth from pressure: 1025 sea water, 997 fresh"),
+    Key("g_m_s2", float, 9.81, 9.7, 9.9,
+        doc="gravity for depth from pressure"),
     Key("min_m", float, -1.0, -100.0, 0.0, doc="valid range: lower end"),
     Key("max_m", float, 1000.0, 0.1, 11000.0, doc="valid range: upper end"),
     Key("max_rate_m_s", float, 3.0, 0.01, 100.0, doc="plausible rate of change"),
@@ -74,11 +81,14 @@ DEPTH = Section("depth", (
 ))
 
 SETPOINT = Section("setpoint", (
-    Key("source", str, "fixed", choices=SETPOINT_SOURCES),
+    Key("source", str, "fixed", choices=SETPOINT_SOURCES,
+        doc="fixed: depth_m; profile: profile_file; paper: the paper's profile; mavlink or zenoh: commanded from the GCS or shore"),
     Key("depth_m", float, 5.0, 0.0, 11000.0, doc="fixed setpoint, and the initial one for mavlink"),
     Key("profile_file", str, "", doc="CSV time_s,depth_m for source = profile (relative to this file)"),
-    Key("min_m", float, 0.0, 0.0, 11000.0),
-    Key("max_m", float, 100.0, 0.0, 11000.0),
+    Key("min_m", float, 0.0, 0.0, 11000.0,
+        doc="the shallowest setpoint accepted from any source"),
+    Key("max_m", float, 100.0, 0.0, 11000.0,
+        doc="the deepest setpoint accepted from any source"),
     Key("mavlink_system_id", int, 255, 1, 255,
         doc="source = mavlink: setpoints are taken from this system id only"),
     Key("mavlink_component_id", int, 190, 0, 255,
@@ -97,7 +107,8 @@ OUTPUTS = Section("outputs", (
 
 # Telemetry to shore and commands from shore (see the Zenoh issue).
 ZENOH = Section("zenoh", (
-    Key("enabled", bool, False),
+    Key("enabled", bool, False,
+        doc="publish telemetry and events to shore over Zenoh, and answer status queries"),
     Key("vehicle", str, "auv1", doc="the vehicle's name in the key space auv/<vehicle>/..."),
     Key("mode", str, None, choices=("client", "peer", "router"), nullable=True,
         doc="Zenoh mode; omitted: the config file's, else client"),
@@ -115,28 +126,42 @@ ZENOH = Section("zenoh", (
 ))
 
 BALLAST = Section("ballast", (
-    Key("method", str, "relay", choices=("relay", "servo")),
-    Key("valve_relay", int, 0, 0, 15),
-    Key("pump_relay", int, 1, 0, 15),
-    Key("servo", int, 9, 1, 32),
-    Key("servo_eject_us", int, 1100, 800, 2200),
-    Key("servo_stop_us", int, 1500, 800, 2200),
-    Key("servo_inject_us", int, 1900, 800, 2200),
+    Key("method", str, "relay", choices=("relay", "servo"),
+        doc="relay: two relays (valve inject, pump eject, MAV_CMD_DO_SET_RELAY); servo: one output (MAV_CMD_DO_SET_SERVO)"),
+    Key("valve_relay", int, 0, 0, 15,
+        doc="method = relay: the relay instance of the inlet valve (inject)"),
+    Key("pump_relay", int, 1, 0, 15,
+        doc="method = relay: the relay instance of the pump (eject)"),
+    Key("servo", int, 9, 1, 32,
+        doc="method = servo: the autopilot output driving the ballast"),
+    Key("servo_eject_us", int, 1100, 800, 2200,
+        doc="method = servo: pulse width for eject (-1)"),
+    Key("servo_stop_us", int, 1500, 800, 2200,
+        doc="method = servo: pulse width for stop (0)"),
+    Key("servo_inject_us", int, 1900, 800, 2200,
+        doc="method = servo: pulse width for inject (+1)"),
     Key("refresh_s", float, 1.0, 0.1, 60.0, doc="re-send the ballast state this often"),
     Key("trim_when_disarmed", bool, False,
         doc="keep running the controller and apply its ballast command while the vehicle is disarmed "
             "(thrust stays neutral, and the PI then integrates what the thrusters would have taken); "
             "off: ballast stopped and the controller frozen"),
-    Key("ack_timeout_s", float, 1.0, 0.05, 10.0),
+    Key("ack_timeout_s", float, 1.0, 0.05, 10.0,
+        doc="a ballast command not acknowledged (COMMAND_ACK) within this is counted and sent again"),
 ))
 
 FAILSAFE = Section("failsafe", (
-    Key("depth_action", str, "surface", choices=ACTIONS),
-    Key("max_depth_m", float, 100.0, 0.1, 11000.0),
-    Key("max_depth_hysteresis_m", float, 1.0, 0.0, 100.0),
-    Key("max_depth_action", str, "surface", choices=ACTIONS),
-    Key("heartbeat_timeout_s", float, 3.0, 0.5, 60.0),
-    Key("heartbeat_action", str, "neutral", choices=ACTIONS),
+    Key("depth_action", str, "surface", choices=ACTIONS,
+        doc="what the daemon does while it has no fresh, plausible depth"),
+    Key("max_depth_m", float, 100.0, 0.1, 11000.0,
+        doc="deeper than this is a failsafe (clears max_depth_hysteresis_m shallower)"),
+    Key("max_depth_hysteresis_m", float, 1.0, 0.0, 100.0,
+        doc="the max-depth failsafe clears this much shallower than max_depth_m"),
+    Key("max_depth_action", str, "surface", choices=ACTIONS,
+        doc="what the daemon does below max_depth_m"),
+    Key("heartbeat_timeout_s", float, 3.0, 0.5, 60.0,
+        doc="no autopilot HEARTBEAT for this long is a failsafe"),
+    Key("heartbeat_action", str, "neutral", choices=ACTIONS,
+        doc="what the daemon does while the autopilot's heartbeat is lost"),
     Key("recovery_s", float, 2.0, 0.0, 600.0, doc="a cause must stay clear this long"),
     Key("startup_timeout_s", float, 10.0, 0.0, 600.0,
         doc="at start, wait this long for the first depth sample and heartbeat before a failsafe"),
@@ -144,20 +169,61 @@ FAILSAFE = Section("failsafe", (
     Key("depth_frozen_s", float, 0.0, 0.0, 600.0,
         doc="a depth reading unchanged, bit for bit, this long is a stuck sensor (0: off; for a sensor "
             "whose noise is above its resolution, so a good reading always moves)"),
-    Key("depth_frozen_action", str, "surface", choices=ACTIONS),
+    Key("depth_frozen_action", str, "surface", choices=ACTIONS,
+        doc="what the daemon does while the depth reading is frozen (see depth_frozen_s)"),
     Key("reset_after_s", float, 30.0, 0.0, 3600.0,
         doc="a hold (the controller frozen, not in control) longer than this resets the controller when "
             "control returns; a shorter one resumes from the frozen state"),
 ))
 
 LOG = Section("log", (
-    Key("summary_period_s", float, 10.0, 0.5, 3600.0),
+    Key("summary_period_s", float, 10.0, 0.5, 3600.0,
+        doc="log a one-line summary (depth, commands, failsafe, counters) this often"),
     Key("dir", str, "", doc="flight log directory (\"\": none); relative to the working directory"),
     Key("max_bytes", int, 50_000_000, 10_000, 10**12, doc="rotate a flight log file beyond this size"),
     Key("flush_s", float, 0.5, 0.05, 1.0, doc="the flight log reaches the kernel at least this often"),
 ))
 
-SCHEMA = (MAVLINK, DEPTH, SETPOINT, THRUSTERS, OUTPUTS, BALLAST, FAILSAFE, LOG, CONTROLLER, ACTUATORS, CAN, ZENOH)
+# `depth-bridge commission`: the manoeuvre's plan (bridge/commission.py flies it; docs/commissioning.md).
+# The band is checked against [setpoint] and [failsafe] only when a manoeuvre is flown
+# (commission.plan_from_config), so a config that never commissions is not refused for its defaults.
+_PWM_LEVEL = "a multiple of [actuators] pwm_step_pct"
+COMMISSION = Section("commission", (
+    Key("depth_min_m", float, 2.0, 0.0, 11000.0,
+        doc="the safe band's shallow edge: the excitation flies only while the depth is in the band"),
+    Key("depth_max_m", float, 10.0, 0.1, 11000.0,
+        doc="the safe band's deep edge, shallower than [failsafe] max_depth_m; leaving the band interrupts "
+            "the excitation and the controller brings the vehicle back to the band's middle"),
+    Key("settle_tolerance_m", float, 1.0, 0.05, 1000.0,
+        doc="the excitation starts (and goes on after an interruption) once the depth has stayed this close "
+            "to the band's middle, and still (within half of it of where it was), for settle_dwell_s"),
+    Key("settle_dwell_s", float, 5.0, 0.0, 600.0, doc="how long the depth must stay within settle_tolerance_m"),
+    Key("settle_timeout_s", float, 300.0, 1.0, 3600.0,
+        doc="flying this long without settling ends the manoeuvre (incomplete, neutral)"),
+    Key("max_interruptions", int, 3, 0, 100,
+        doc="interruptions (band left, a failsafe) after which the rest of the excitation is skipped for the hold"),
+    Key("quiet_s", float, 20.0, 0.0, 600.0,
+        doc="open-loop neutral (thrust 0, ballast stopped) at the start: the sensor's noise, the buoyancy drift"),
+    Key("step_pwm_pct", list, [10, 20, 40, 60], 1, 100, item_type=int,
+        doc=f"thrust step amplitudes, each flown down then up ({_PWM_LEVEL}); include one near the dead band"),
+    Key("step_s", float, 2.0, 0.1, 120.0,
+        doc="each step's length; the excursion is about amplitude x alpha2_n x step_s / damping"),
+    Key("step_rest_s", float, 15.0, 0.0, 600.0,
+        doc="neutral after each step and each PRBS: the coast to rest (a few M/beta)"),
+    Key("prbs_pwm_pct", list, [20, 40, 60], 1, 100, item_type=int,
+        doc=f"PRBS amplitudes: one maximum-length sequence of +-A per amplitude ({_PWM_LEVEL})"),
+    Key("prbs_bit_s", float, 0.5, 0.05, 60.0, doc="the PRBS's bit time (a multiple of the control period)"),
+    Key("prbs_order", int, 6, 3, 10, doc="the PRBS's shift register length n: 2^n - 1 bits per sequence"),
+    Key("ballast_inject_s", float, 90.0, 0.0, 3600.0, doc="ballast inject (+1), thrust neutral"),
+    Key("ballast_hold_s", float, 60.0, 0.0, 3600.0,
+        doc="quiet after the inject and after the eject (the tank's leak, the drift)"),
+    Key("ballast_eject_s", float, 120.0, 0.0, 3600.0, doc="ballast eject (-1), thrust neutral"),
+    Key("hold_s", float, 30.0, 0.0, 3600.0, doc="the closed-loop controller holds the band's middle at the end"),
+), doc="The commissioning manoeuvre's plan (`depth-bridge commission`). Explained in "
+       "[commissioning.md](commissioning.md).")
+
+SCHEMA = (MAVLINK, DEPTH, SETPOINT, THRUSTERS, OUTPUTS, BALLAST, FAILSAFE, LOG, CONTROLLER, ACTUATORS, CAN, ZENOH,
+          COMMISSION)
 DEFAULT_FILE = CONFIG_DIR / "bridge.toml"
 
 
