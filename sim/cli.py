@@ -27,7 +27,7 @@ def _fmt_table(rows: dict[str, dict[str, float]]) -> str:
 
 def cmd_scenario(args) -> int:
     from .plot import plot_runs
-    from .scenarios import SCENARIOS, run, write_csv
+    from .scenarios import SCENARIOS, offset_note, run, write_csv
     from .vehicle_config import load_vehicle
 
     names = list(SCENARIOS) if args.all else [args.name]
@@ -39,9 +39,16 @@ def cmd_scenario(args) -> int:
     if out:
         out.mkdir(parents=True, exist_ok=True)
     results, figs = [], {}
+    offset_from = getattr(args, "offset_from", "scenario")
+    offsets = {}
     for name in names:
+        note = offset_note(SCENARIOS[name], vp, offset_from)
+        if note:
+            print(f"depth-sim scenario: note: {note}", file=sys.stderr)
         t0 = time.perf_counter()
-        r = run(SCENARIOS[name], vp, cp)
+        r = run(SCENARIOS[name], vp, cp, offset_from=offset_from)
+        offsets[name] = {"net_buoyancy_kg": r.vehicle.net_buoyancy_kg, "source": r.net_buoyancy_source,
+                         "vehicle_file_kg": vp.net_buoyancy_kg}
         wall = time.perf_counter() - t0
         r.figures["wall_s"] = wall
         r.figures["real_time_factor"] = r.figures["duration_s"] / wall
@@ -56,8 +63,10 @@ def cmd_scenario(args) -> int:
         print(f"{r.scenario:22s} rms {f['rms_error_m']:.3f} m  max {f['max_abs_error_m']:.3f} m  "
               f"final {f['final_error_m']:+.3f} m  impulse {f['thruster_impulse_n_s']:.1f} N s  "
               f"pwm changes {f['pwm_changes']}  ballast changes {f['ballast_changes']}  "
-              f"tank {f['final_tank_kg'] * 1000:.2f} g  ({f['real_time_factor']:.0f}x real time)")
-    doc = {"vehicle": vars(vp) | {}, "controller": vars(cp) | {}, "scenarios": figs}
+              f"tank {f['final_tank_kg'] * 1000:.2f} g  offset {r.vehicle.net_buoyancy_kg * 1000:+.2f} g "
+              f"({r.net_buoyancy_source})  ({f['real_time_factor']:.0f}x real time)")
+    # "vehicle": the file's values; "net_buoyancy": the offset each run flew and where it came from
+    doc = {"vehicle": vars(vp) | {}, "controller": vars(cp) | {}, "scenarios": figs, "net_buoyancy": offsets}
     if args.json:
         Path(args.json).write_text(json.dumps(doc, indent=2, default=float))
     if out:
@@ -81,7 +90,8 @@ def cmd_compare(args) -> int:
     for needed in ("paper", "thrusters-only"):       # the goal is measured against these two
         if needed not in names:
             names.insert(0, needed)
-    cells = cmp.make_grid(full=args.full)
+    # the grid of vehicles with ideal actuators, and the default vehicle with imperfect ones
+    cells = cmp.make_grid(full=args.full) + cmp.imperfect_cells()
     out = Path(args.out)
     print(f"depth-sim compare: {len(cells)} cells x {len(names)} controllers on {args.workers} worker(s) -> {out}",
           flush=True)
@@ -94,7 +104,15 @@ def cmd_compare(args) -> int:
             last[0] = now
             print(f"  {i}/{n} runs, {now - t0:.0f} s", flush=True)
 
-    grid = cmp.run_grid(cells, names, workers=args.workers, progress=progress)
+    # the recommended set also configured for the imperfect actuators, where a key can express them
+    flown, needs = list(names), None
+    if cmp.RECOMMENDED in names:
+        configured = cmp.RECOMMENDED + cmp.CONFIGURED
+        flown.append(configured)
+
+        def needs(name, cell):
+            return name != configured or bool(cmp.actuator_keys(cell))
+    grid = cmp.run_grid(cells, flown, workers=args.workers, progress=progress, needs=needs)
     wall = time.perf_counter() - t0
     doc = cmp.write_report(out, grid, names, cells, wall, args.full, plots=not args.no_plots)
     print((out / "report.md").read_text().split("## profile")[0])
@@ -119,6 +137,10 @@ def build_parser() -> argparse.ArgumentParser:
     sc.add_argument("--csv", help="write the trace (one row per tick) to this CSV file")
     sc.add_argument("--plot", help="write PNG panels to this file")
     sc.add_argument("--out", help="directory for CSV, JSON, Markdown table and PNG of every run")
+    sc.add_argument("--offset-from", choices=("scenario", "vehicle"), default="scenario",
+                    help="the net buoyancy flown: each scenario's own (default: the paper's runs are neutral or "
+                         "5 g light; a note is printed when it replaces the file's) or the vehicle file's "
+                         "[vehicle] net_buoyancy_kg")
     sc.set_defaults(func=cmd_scenario)
 
     co = sub.add_parser("compare", help="every controller over a grid of vehicles, tanks, offsets and sensors; "
@@ -142,12 +164,34 @@ def build_parser() -> argparse.ArgumentParser:
     from .can_hub import add_arguments
     add_arguments(hub)
     hub.set_defaults(func=cmd_can_hub)
+
+    idf = sub.add_parser("identify", help="fit the vehicle's heave model, actuators and sensor to a flight log "
+                                          "(.jsonl, .tlog or CSV trace); writes a vehicle.toml, a report and a PNG")
+    from .fit import add_arguments as add_identify_arguments
+    add_identify_arguments(idf)
+    idf.set_defaults(func=cmd_identify)
+
+    de = sub.add_parser("design", help="gains for a vehicle file by stated rules (crossover, phase margin, split, "
+                                       "anti-windup); writes the [controller] section and flies it against Table 1")
+    from .tuning import add_arguments as add_design_arguments
+    add_design_arguments(de)
+    de.set_defaults(func=cmd_design)
     return ap
 
 
 def cmd_can_hub(args) -> int:
     from .can_hub import cmd_can_hub as run_hub
     return run_hub(args)
+
+
+def cmd_identify(args) -> int:
+    from .fit import cmd_identify as run_identify
+    return run_identify(args)
+
+
+def cmd_design(args) -> int:
+    from .tuning import cmd_design as run_design
+    return run_design(args)
 
 
 def cmd_vehicle(args) -> int:

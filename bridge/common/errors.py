@@ -24,6 +24,8 @@ What the programs do with each (the exit codes are the commands' own):
   the counter it goes to.
 - ``AlreadyRunning``: another daemon holds this vehicle's lock.  Exit 4.
 - ``SessionError``: depth-watch could not open its Zenoh session.
+- ``FlightLogError``: a flight log or trace that ``depth-sim identify`` cannot
+  read; the text names the file (and line) and what is wrong.  Exit 2.
 """
 from __future__ import annotations
 
@@ -79,3 +81,7 @@ class AlreadyRunning(BridgeError, RuntimeError):
 
 class SessionError(BridgeError, RuntimeError):
     """No Zenoh session could be opened (depth-watch)."""
+
+
+class FlightLogError(BridgeError, ValueError):
+    """A log ``depth-sim identify`` cannot read: the message names the file and what is wrong."""
