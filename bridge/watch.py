@@ -8,6 +8,7 @@
     depth-watch setpoint auv1 12.5 --connect tcp/127.0.0.1:7448 --user shore --password-file F
     depth-watch hold auv1 | depth-watch resume auv1
     depth-watch plot run.jsonl --out run.png      panels of a recorded run
+    depth-watch serve --listen tcp/127.0.0.1:7447 --token-file F   the fleet on a web page (127.0.0.1:8080)
 
 Exit status: 0 done (a command accepted), 1 a command refused or nothing
 seen, 2 bad usage or config, 3 no Zenoh session (nothing listening there,
@@ -389,7 +390,7 @@ def cmd_plot(args) -> int:
 
 
 # --- command line --------------------------------------------------------------------------
-SUBCOMMANDS = ("watch", "status", "setpoint", "set", "hold", "resume", "cmd", "plot")
+SUBCOMMANDS = ("watch", "status", "setpoint", "set", "hold", "resume", "cmd", "plot", "serve")
 
 
 def _session_options() -> argparse.ArgumentParser:
@@ -463,6 +464,8 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("recording")
     pl.add_argument("--out", required=True, help="PNG file")
     pl.set_defaults(func=cmd_plot)
+    from .shore_web.cli import add_serve_parser      # the server itself (aiohttp) is imported only to serve
+    add_serve_parser(sub, common)
     return ap
 
 

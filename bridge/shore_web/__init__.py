@@ -1,0 +1,1 @@
+"""depth-watch serve: the shore web page (live fleet view, commands, replay)."""
