@@ -31,13 +31,13 @@ test: $(STAMP)
 	$(PY) -m pytest -q -n $(TEST_WORKERS) -m 'not timing'
 
 bench: $(STAMP)
-	$(PY) bench/run.py --out $(OUT)/bench
+	$(PY) -m bench.run --out $(OUT)/bench
 
 # Coverage-guided fuzzing with atheris (an optional extra): FUZZ_RUNS inputs per harness.
 FUZZ_RUNS ?= 200000
 fuzz: $(STAMP)
 	$(PY) -m pip install --quiet -e '.[fuzz]'
-	$(PY) fuzz/run.py --runs $(FUZZ_RUNS)
+	$(PY) -m fuzz.run --runs $(FUZZ_RUNS)
 
 # The wheel for the companion computer (docs/deploy.md), built with the venv's setuptools.
 wheel: $(STAMP)

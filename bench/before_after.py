@@ -28,11 +28,9 @@ import tempfile
 import io
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
+from bench.daemon_bench import run_loop
 
-from bench.daemon_bench import run_loop  # noqa: E402
+ROOT = Path(__file__).resolve().parent.parent
 
 BEFORE = "f38a4cc"
 

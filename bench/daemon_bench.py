@@ -20,14 +20,10 @@ from bridge.daemon import Daemon
 from bridge.daemon_config import DaemonConfig
 from bridge.depth import DepthSample
 from controller.complementary import ComplementaryController
-from sim import sitl
+from sim import harness
 
 from bench.procfs import cpu_s, rss_kb, run_s
-
-
-def _pct(xs, q):
-    s = sorted(xs)
-    return s[min(len(s) - 1, int(q * (len(s) - 1) + 0.5))] if s else float("nan")
+from bench.stats import percentile
 
 
 def bench_tick(opts) -> dict:
@@ -37,7 +33,7 @@ def bench_tick(opts) -> dict:
     sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)       # the "autopilot": receives, never reads
     sink.bind(("127.0.0.1", 0))
     port = sink.getsockname()[1]
-    cfg = DaemonConfig(sitl.write_config(tmp / "b.toml", mavlink={"endpoint": f"udpout:127.0.0.1:{port}"},
+    cfg = DaemonConfig(harness.write_config(tmp / "b.toml", mavlink={"endpoint": f"udpout:127.0.0.1:{port}"},
                                          setpoint={"source": "fixed", "depth_m": 5.0},
                                          failsafe={"startup_timeout_s": 600.0, "heartbeat_timeout_s": 60.0}))
     d = Daemon(cfg)
@@ -83,7 +79,7 @@ def bench_tick(opts) -> dict:
     med_t, med_b = statistics.median(tt), statistics.median(tb)
     rows = [
         ("daemon tick median", round(med_t, 2), "us", f"{n_batches} batches of {per} ticks, MAVLink out"),
-        ("daemon tick p99", round(_pct(tt, 0.99), 2), "us", "99th percentile of the per-batch means"),
+        ("daemon tick p99", round(percentile(tt, 0.99), 2), "us", "99th percentile of the per-batch means"),
         ("bare step + pymavlink send median", round(med_b, 2), "us", "the same messages, nothing else"),
         ("daemon tick / bare", round(med_t / med_b, 2), "x", "cost of the loop's bookkeeping"),
     ]
@@ -99,15 +95,15 @@ def run_loop(rate_hz: float, duration_s: float, tmp: Path, sensor_hz: float = 20
     ``mavlink``: further [mavlink] keys for the daemon (e.g. receive = "on_arrival").
     ``trace``: write the per-tick trace (off: the daemon as deployed; no sample-age figure)."""
     where = {} if code_root is None else {"extra_env": {"PYTHONPATH": str(code_root)}, "cwd": str(code_root)}
-    conf = Path(code_root) / "config" if code_root is not None else sitl.CONFIG_DIR   # each version's own schema
-    port = sitl.free_udp_port()
-    cfg = sitl.write_config(tmp / f"b{rate_hz:g}.toml", base=conf / "bridge.toml",
+    conf = Path(code_root) / "config" if code_root is not None else harness.CONFIG_DIR   # each version's own schema
+    port = harness.free_udp_port()
+    cfg = harness.write_config(tmp / f"b{rate_hz:g}.toml", base=conf / "bridge.toml",
                             mavlink={"endpoint": f"udpout:127.0.0.1:{port}", **(mavlink or {})},
                             setpoint={"source": "fixed", "depth_m": 5.0}, controller={"rate_hz": float(rate_hz)},
                             log={"summary_period_s": 3600.0})
-    vcfg = sitl.write_config(tmp / "v.toml", base=conf / "vehicle.toml", sitl={"sensor_rate_hz": sensor_hz})
+    vcfg = harness.write_config(tmp / "v.toml", base=conf / "vehicle.toml", sitl={"sensor_rate_hz": sensor_hz})
     stats_f, trace_f = tmp / f"stats{rate_hz:g}.json", tmp / f"trace{rate_hz:g}.csv"
-    vehicle = sitl.start(["-m", "sim.cli", "vehicle", "--config", str(vcfg), "--endpoint",
+    vehicle = harness.start(["-m", "sim.cli", "vehicle", "--config", str(vcfg), "--endpoint",
                           f"udpin:127.0.0.1:{port}", "--initial-depth", "5"], log_path=tmp / "vehicle.log", **where)
     time.sleep(0.5)
     env = dict(os.environ, **where.get("extra_env", {}))
@@ -130,7 +126,7 @@ def run_loop(rate_hz: float, duration_s: float, tmp: Path, sensor_hz: float = 20
         if time.monotonic() - t0 > duration_s + 30:
             bridge.terminate()
     cpu_total_s = ru.ru_utime + ru.ru_stime
-    sitl.stop(vehicle)
+    harness.stop(vehicle)
     # Steady state: from 3 s in (start-up and imports done) to the last sample.
     steady = [x for x in rss if x[0] >= 3.0]
     if len(steady) >= 2:
@@ -141,7 +137,7 @@ def run_loop(rate_hz: float, duration_s: float, tmp: Path, sensor_hz: float = 20
     st = json.loads(stats_f.read_text())
     old = None
     if trace:
-        tr = sitl.from_first_control(sitl.read_trace(trace_f))
+        tr = harness.from_first_control(harness.read_trace(trace_f))
         old = int((tr["sample_age_s"] > 1.0 / sensor_hz + 0.002).sum())
     return {"rate_hz": rate_hz, "duration_s": duration_s, "ticks": st["ticks"], "overruns": st["overruns"],
             "skipped_ticks": st["skipped_ticks"], "stale_ticks": st["stale_ticks"],
@@ -173,8 +169,8 @@ def bare_sleep_loop(rate_hz: float, duration_s: float) -> dict:
             lt -= int(lt // T) * T
         late.append(lt)
         k += 1
-    return {"ticks": len(late), "overruns": overruns, "lateness_median_ms": _pct(late, 0.5) * 1e3,
-            "lateness_p99_ms": _pct(late, 0.99) * 1e3, "lateness_max_ms": max(late) * 1e3}
+    return {"ticks": len(late), "overruns": overruns, "lateness_median_ms": percentile(late, 0.5) * 1e3,
+            "lateness_p99_ms": percentile(late, 0.99) * 1e3, "lateness_max_ms": max(late) * 1e3}
 
 
 def bench_loop(opts) -> dict:

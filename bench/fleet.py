@@ -1,6 +1,6 @@
 """Fleet benchmark: N simulated vehicles and N daemons on this machine, one depth-watch on shore.
 
-    .venv/bin/python bench/fleet.py --n 1,5,10,20,30 --duration 30 [--retries 1] [--out out/bench]
+    .venv/bin/python -m bench.fleet --n 1,5,10,20,30 --duration 30 [--retries 1] [--out out/bench]
 
 For each N in an increasing list: one depth-watch as the Zenoh router
 (tcp/127.0.0.1, a free port) printing every item it receives as a JSON
@@ -47,19 +47,15 @@ import threading
 import time
 from pathlib import Path
 
+from bench.procfs import cpu_s, pss_kb, rss_kb, thread_cpu_s
+from bench.procfs import listening as _listening
+from bench.stats import percentile
+from sim import harness
+
 ROOT = Path(__file__).resolve().parent.parent
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
 
-from sim import sitl  # noqa: E402
-
-ZENOH_TOML = sitl.CONFIG_DIR / "bridge-zenoh.toml"
+ZENOH_TOML = harness.CONFIG_DIR / "bridge-zenoh.toml"
 RATE_HZ = 10.0
-
-
-# --- /proc: bench/procfs.py ------------------------------------------------------------
-from bench.procfs import cpu_s, pss_kb, rss_kb, thread_cpu_s  # noqa: E402
-from bench.procfs import listening as _listening  # noqa: E402
 
 
 def machine_mem_used_mb() -> float:
@@ -93,16 +89,11 @@ class Ports:
 
     def get(self, proto: str) -> int:
         for _ in range(100):
-            p = sitl.free_tcp_port() if proto == "tcp" else sitl.free_udp_port()
+            p = harness.free_tcp_port() if proto == "tcp" else harness.free_udp_port()
             if (proto, p) not in self.used:
                 self.used.add((proto, p))
                 return p
         raise RuntimeError("no free port")
-
-
-def _pct(xs, q):
-    s = sorted(xs)
-    return s[min(len(s) - 1, int(q * (len(s) - 1) + 0.5))] if s else float("nan")
 
 
 # --- what depth-watch printed -------------------------------------------------------------
@@ -151,60 +142,17 @@ class WatchLog:
                 self.alive[name] = kind
 
 
-# --- the processes -------------------------------------------------------------------------
-class Proc:
-    def __init__(self, cls: str, name: str, args: list[str], log: Path):
-        self.cls, self.name, self.log = cls, name, log
-        self._f = open(log, "w")
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        # Own session and process group: signals from the terminal do not reach it (we stop it,
-        # in order), and killpg takes any child with it.
-        self.p = subprocess.Popen([sys.executable, *args], stdout=self._f, stderr=subprocess.STDOUT, env=env,
-                                  cwd=ROOT, start_new_session=True)
-        self.pid = self.p.pid
-
-    def alive(self) -> bool:
-        return self.p.poll() is None
-
-    def signal(self, sig) -> None:
-        if self.p.poll() is None:
-            try:
-                os.killpg(self.pid, sig)
-            except ProcessLookupError:
-                pass
-
-    def wait(self, deadline: float) -> int | None:
-        try:
-            return self.p.wait(max(0.0, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            return None
-
-    def kill(self) -> None:
-        self.signal(signal.SIGKILL)
-        try:
-            self.p.wait(5)
-        except subprocess.TimeoutExpired:
-            pass
-
-    def close_log(self) -> None:
-        if not self._f.closed:
-            self._f.close()
+# --- the processes: sim/harness.py's harness -------------------------------------------------------
+def _start(cls: str, name: str, args: list[str], log: Path) -> subprocess.Popen:
+    """A process of the fleet, logging to `log`, in its own session and process group: signals from the
+    terminal do not reach it (we stop it, in order), and stopping it takes any child with it."""
+    p = harness.start(args, log_path=log, name=name, cwd=ROOT, start_new_session=True)
+    p.cls = cls
+    return p
 
 
-def stop_group(procs: list[Proc], timeout_s: float) -> dict[str, int | None]:
-    """SIGINT every one, wait for all up to timeout_s, SIGKILL (process group) what is left."""
-    for p in procs:
-        p.signal(signal.SIGINT)
-    deadline = time.monotonic() + timeout_s
-    codes = {}
-    for p in procs:
-        codes[p.name] = p.wait(deadline)
-    for p in procs:
-        if p.alive():
-            p.kill()
-            codes[p.name] = None            # killed: not a clean exit
-        p.close_log()
-    return codes
+def _alive(p: subprocess.Popen) -> bool:
+    return p.poll() is None
 
 
 class StatusClient:
@@ -259,9 +207,9 @@ def run_fleet(n: int, duration_s: float, tmp: Path, settle_s: float = 2.0, up_ti
     life_s = 60.0 + n * (up_timeout_s + 5.0) + settle_s + duration_s + 120.0
     watch_out = tmp / "watch.jsonl"
     wl = WatchLog(watch_out)
-    watch: Proc | None = None
-    vehicles: list[Proc] = []
-    daemons: list[Proc] = []
+    watch: subprocess.Popen | None = None
+    vehicles: list[subprocess.Popen] = []
+    daemons: list[subprocess.Popen] = []
     names = [_vehicle_name(i) for i in range(n)]
     status: StatusClient | None = None
     res: dict = {"n": n, "duration_s": duration_s, "rate_hz": RATE_HZ, "zenoh_port": zport, "tmp": str(tmp),
@@ -270,22 +218,22 @@ def run_fleet(n: int, duration_s: float, tmp: Path, settle_s: float = 2.0, up_ti
     t_begin = time.monotonic()
     codes_d, codes_v, code_w = {}, {}, None
     try:
-        watch = Proc("watch", "watch", ["-m", "bridge.watch", "--listen", f"tcp/127.0.0.1:{zport}", "--json",
+        watch = _start("watch", "watch", ["-m", "bridge.watch", "--listen", f"tcp/127.0.0.1:{zport}", "--json",
                                         "--duration", f"{life_s:.0f}"], watch_out)
-        if not sitl.wait_for(lambda: _listening("tcp", zport) or not watch.alive(), 20, 0.05) or not watch.alive():
+        if not harness.wait_for(lambda: _listening("tcp", zport) or not _alive(watch), 20, 0.05) or not _alive(watch):
             raise RuntimeError(f"depth-watch did not listen on tcp/127.0.0.1:{zport}: "
                                f"{watch.log.read_text()[-1500:]}")
         status = StatusClient(zport)
         for i, name in enumerate(names):
             uport = ports.get("udp")
             depth = 2.0 + (i % 7)
-            v = Proc("vehicle", name, ["-m", "sim.cli", "vehicle", "--endpoint", f"udpin:127.0.0.1:{uport}",
+            v = _start("vehicle", name, ["-m", "sim.cli", "vehicle", "--endpoint", f"udpin:127.0.0.1:{uport}",
                                        "--initial-depth", f"{depth:g}", "--duration", f"{life_s:.0f}",
                                        "--json", str(tmp / f"vehicle-{name}.json")], tmp / f"vehicle-{name}.log")
             vehicles.append(v)
-            if not sitl.wait_for(lambda: _listening("udp", uport) or not v.alive(), 20, 0.05) or not v.alive():
+            if not harness.wait_for(lambda: _listening("udp", uport) or not _alive(v), 20, 0.05) or not _alive(v):
                 raise RuntimeError(f"vehicle {name} did not bind udp 127.0.0.1:{uport}: {v.log.read_text()[-1500:]}")
-            cfg = sitl.write_config(
+            cfg = harness.write_config(
                 tmp / f"bridge-{name}.toml", base=ZENOH_TOML,
                 mavlink={"endpoint": f"udpout:127.0.0.1:{uport}"},
                 setpoint={"source": "fixed", "depth_m": 5.0},
@@ -294,19 +242,19 @@ def run_fleet(n: int, duration_s: float, tmp: Path, settle_s: float = 2.0, up_ti
                 zenoh={"enabled": True, "vehicle": name, "mode": "client",
                        "connect": [f"tcp/127.0.0.1:{zport}"], "listen": [],
                        "multicast_scouting": False, "gossip": False})
-            d = Proc("daemon", name, ["-m", "bridge.cli", "run", "--config", str(cfg), "--duration",
+            d = _start("daemon", name, ["-m", "bridge.cli", "run", "--config", str(cfg), "--duration",
                                       f"{life_s:.0f}", "--stats", str(tmp / f"stats-{name}.json")],
                      tmp / f"bridge-{name}.log")
             daemons.append(d)
 
             def up():
                 wl.poll()
-                return name in wl.in_control or not d.alive() or not v.alive()
+                return name in wl.in_control or not _alive(d) or not _alive(v)
 
-            sitl.wait_for(up, up_timeout_s, 0.1)
+            harness.wait_for(up, up_timeout_s, 0.1)
             if name not in wl.in_control:
                 raise RuntimeError(f"daemon {name} not seen in control by depth-watch within {up_timeout_s:g} s "
-                                   f"(daemon {'alive' if d.alive() else 'exited'}): {d.log.read_text()[-1500:]}")
+                                   f"(daemon {'alive' if _alive(d) else 'exited'}): {d.log.read_text()[-1500:]}")
         res["startup_s"] = time.monotonic() - t_begin
         log(f"  N={n}: all {n} daemons in control after {res['startup_s']:.1f} s; settling {settle_s:g} s")
         time.sleep(settle_s)
@@ -335,7 +283,7 @@ def run_fleet(n: int, duration_s: float, tmp: Path, settle_s: float = 2.0, up_ti
                 next_rss += rss_every_s
             if now - t0 >= duration_s:
                 break
-            dead = [p.name for p in everyone if not p.alive()]
+            dead = [p.name for p in everyone if not _alive(p)]
             if dead:
                 failure = f"exited during the window: {', '.join(dead)}"
                 break
@@ -374,13 +322,13 @@ def run_fleet(n: int, duration_s: float, tmp: Path, settle_s: float = 2.0, up_ti
         # Daemons first (their last records and stop events still reach depth-watch), then the
         # vehicles, then depth-watch, which has received everything by then.
         ts = time.monotonic()
-        codes_d = stop_group(daemons, 20.0)
+        codes_d = harness.stop_all(daemons, 20.0, signal.SIGINT)
         td = time.monotonic()
         time.sleep(1.0)
-        codes_v = stop_group(vehicles, 10.0)
+        codes_v = harness.stop_all(vehicles, 10.0, signal.SIGINT)
         tv = time.monotonic()
         if watch is not None:
-            code_w = stop_group([watch], 10.0)["watch"]
+            code_w = harness.stop_all([watch], 10.0, signal.SIGINT)["watch"]
         res["stop_s"] = {"daemons": td - ts, "vehicles": tv - td - 1.0, "watch": time.monotonic() - tv}
     res["exit_codes"] = {"daemons": codes_d, "vehicles": codes_v, "watch": code_w}
     res["total_wall_s"] = time.monotonic() - t_begin
@@ -420,7 +368,7 @@ def _figures(res: dict, names: list[str], tmp: Path, wl: WatchLog, failure: str 
             "lateness_max_ms": st["lateness_max_s"] * 1e3 if st else None,
             "window_ticks": win_ticks, "window_overruns": win_over,
             "window_lateness_median_ms": statistics.median(lw) * 1e3 if lw else None,
-            "window_lateness_p99_ms": _pct(lw, 0.99) * 1e3 if lw else None,
+            "window_lateness_p99_ms": percentile(lw, 0.99) * 1e3 if lw else None,
             "window_lateness_max_ms": max(lw) * 1e3 if lw else None,
             "records_made": made, "records_published": published, "records_received": len(seqs),
             "records_received_distinct": distinct, "records_duplicated": len(seqs) - distinct,
@@ -429,6 +377,8 @@ def _figures(res: dict, names: list[str], tmp: Path, wl: WatchLog, failure: str 
             "records_dropped_queue": zc.get("records_dropped_queue"), "put_errors": zc.get("put_errors"),
             "put_max_ms": zc["put_max_s"] * 1e3 if "put_max_s" in zc else None,
             "seq_max_received": max(seqs) if seqs else None,
+            # Which records did not arrive (seq counts from 1): the first, the last, or between.
+            "seqs_missing": sorted(set(range(1, made + 1)) - set(seqs))[:20] if made else None,
         })
     res["daemons"] = per
     res["vehicles_seen_by_watch"] = sorted(wl.tel)

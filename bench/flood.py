@@ -20,7 +20,7 @@ from bridge.common.mavlink_codec import connect, mavlink
 from bridge.daemon_config import DaemonConfig
 from bridge.depth import DepthValidator
 from bridge.transports.mavlink import MavlinkNode
-from sim import sitl
+from sim import harness
 
 BATCH = 2000           # datagrams per pass: well inside the socket buffer
 
@@ -33,8 +33,8 @@ def _send(socks, port, blobs, n):
 def bench_flood(opts) -> dict:
     rounds = 10 if opts.quick else 40
     tmp = Path(tempfile.mkdtemp(prefix="bench-flood-"))
-    port = sitl.free_udp_port()
-    cfg = DaemonConfig(sitl.write_config(tmp / "b.toml", mavlink={"endpoint": f"udpin:127.0.0.1:{port}"}))
+    port = harness.free_udp_port()
+    cfg = DaemonConfig(harness.write_config(tmp / "b.toml", mavlink={"endpoint": f"udpin:127.0.0.1:{port}"}))
     clock = Clock()
     node = MavlinkNode(cfg, DepthValidator(-1.0, 300.0, 3.0, 1.0), clock.now, from_monotonic=clock.from_monotonic)
     ap = connect(f"udpout:127.0.0.1:{port}", 1, 1)

@@ -17,7 +17,7 @@ vehicle has the command), and the sum, end to end.  Over UDP (MAVLink) and
 over the socketcand CAN hub, at real time.
 
 Registered in bench/run.py as "latency"; also runs alone:
-    .venv/bin/python bench/latency.py --duration 30
+    .venv/bin/python -m bench.latency --duration 30
 """
 from __future__ import annotations
 
@@ -33,11 +33,9 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
+from sim import harness
 
-from sim import sitl  # noqa: E402
+ROOT = Path(__file__).resolve().parent.parent
 
 LEGS = ("in", "wait", "tick", "out", "end_to_end")
 
@@ -58,7 +56,7 @@ def _send_log(path: Path, source: str = "SCALED_PRESSURE2"):
 def join(send_log: Path, trace: Path, source: str = "SCALED_PRESSURE2") -> dict[str, np.ndarray]:
     """Per-tick legs in seconds, for the ticks that used a sample and whose command was received."""
     sent, cmds = _send_log(send_log, source)
-    tr = sitl.read_trace(trace)
+    tr = harness.read_trace(trace)
     ok = np.isfinite(tr["sample_rx_mono_s"]) & np.isfinite(tr["depth_m"])
     rx, start, tx = tr["sample_rx_mono_s"][ok], tr["start_mono_s"][ok], tr["tx_mono_s"][ok]
     i = np.searchsorted(sent, rx, side="right") - 1      # the last message sent before the sample arrived
@@ -72,8 +70,8 @@ def join(send_log: Path, trace: Path, source: str = "SCALED_PRESSURE2") -> dict[
 
 
 def run_case(bus: str, duration_s: float, tmp: Path, rate_hz: float = 10.0, sensor_hz: float = 20.0) -> dict:
-    port = sitl.free_udp_port()
-    vcfg = sitl.write_config(tmp / f"v-{bus}.toml", base=Path(sitl.CONFIG_DIR / "vehicle.toml"),
+    port = harness.free_udp_port()
+    vcfg = harness.write_config(tmp / f"v-{bus}.toml", base=Path(harness.CONFIG_DIR / "vehicle.toml"),
                              sitl={"sensor_rate_hz": sensor_hz})
     send_log, trace, stats = tmp / f"sent-{bus}.csv", tmp / f"trace-{bus}.csv", tmp / f"stats-{bus}.json"
     common = dict(setpoint={"source": "fixed", "depth_m": 5.0}, controller={"rate_hz": float(rate_hz)},
@@ -81,20 +79,20 @@ def run_case(bus: str, duration_s: float, tmp: Path, rate_hz: float = 10.0, sens
     vargs = ["-m", "sim.cli", "vehicle", "--config", str(vcfg), "--endpoint", f"udpin:127.0.0.1:{port}",
              "--initial-depth", "5", "--send-log", str(send_log)]
     if bus == "can":
-        hub = sitl.free_tcp_port()
+        hub = harness.free_tcp_port()
         vargs += ["--can", "all", "--can-hub", str(hub)]
-        bcfg = sitl.write_config(tmp / f"b-{bus}.toml", mavlink={"endpoint": ""}, depth={"source": "CAN"},
+        bcfg = harness.write_config(tmp / f"b-{bus}.toml", mavlink={"endpoint": ""}, depth={"source": "CAN"},
                                  outputs={"actuators": "can"}, can={"port": hub}, **common)
     else:
-        bcfg = sitl.write_config(tmp / f"b-{bus}.toml", mavlink={"endpoint": f"udpout:127.0.0.1:{port}"}, **common)
-    vehicle = sitl.start(vargs, log_path=tmp / f"vehicle-{bus}.log")
+        bcfg = harness.write_config(tmp / f"b-{bus}.toml", mavlink={"endpoint": f"udpout:127.0.0.1:{port}"}, **common)
+    vehicle = harness.start(vargs, log_path=tmp / f"vehicle-{bus}.log")
     try:
         time.sleep(1.0)
         r = subprocess.run([sys.executable, "-m", "bridge.cli", "run", "--config", str(bcfg), "--duration",
                             str(duration_s), "--stats", str(stats), "--trace", str(trace)],
                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=duration_s + 60)
     finally:
-        sitl.stop(vehicle)
+        harness.stop(vehicle)
     if r.returncode != 0:
         raise RuntimeError(f"latency {bus}: depth-bridge exited {r.returncode}")
     legs = join(send_log, trace, "CAN" if bus == "can" else "SCALED_PRESSURE2")

@@ -13,8 +13,8 @@ memory and CPU time of both processes are read from /proc.  At the end:
   vehicle's in-flight messages are bounded by its link model.
 
 Used by ``make bench`` (section "soak", 3 simulated hours) and by
-tests/test_soak.py (20 simulated minutes).  Alone:
-    .venv/bin/python bench/soak.py --hours 3 --speedup 60
+tests/integration/test_soak.py (20 simulated minutes).  Alone:
+    .venv/bin/python -m bench.soak --hours 3 --speedup 60
 """
 from __future__ import annotations
 
@@ -29,32 +29,30 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
+from bench.procfs import cpu_s, rss_kb
+from sim import harness
 
-from bench.procfs import cpu_s, rss_kb  # noqa: E402
-from sim import sitl  # noqa: E402
+ROOT = Path(__file__).resolve().parent.parent
 
 
 def run_soak(hours: float, speedup: float, tmp: Path, rate_hz: float = 10.0) -> dict:
     tmp.mkdir(parents=True, exist_ok=True)
     duration_s = hours * 3600.0
-    port = sitl.free_udp_port()
-    vcfg = sitl.write_config(tmp / "v.toml", base=Path(sitl.CONFIG_DIR / "vehicle.toml"),
+    port = harness.free_udp_port()
+    vcfg = harness.write_config(tmp / "v.toml", base=Path(harness.CONFIG_DIR / "vehicle.toml"),
                              sitl={"sensor_rate_hz": 20.0, "noise_m": 0.003, "depth_loss": 0.01})
-    bcfg = sitl.write_config(tmp / "b.toml", mavlink={"endpoint": f"udpout:127.0.0.1:{port}"},
+    bcfg = harness.write_config(tmp / "b.toml", mavlink={"endpoint": f"udpout:127.0.0.1:{port}"},
                              setpoint={"source": "fixed", "depth_m": 5.0}, controller={"rate_hz": rate_hz},
                              log={"summary_period_s": 600.0})
     logdir, stats_f = tmp / "flightlog", tmp / "stats.json"
-    vehicle = sitl.start(["-m", "sim.cli", "vehicle", "--config", str(vcfg), "--endpoint",
+    vehicle = harness.start(["-m", "sim.cli", "vehicle", "--config", str(vcfg), "--endpoint",
                           f"udpin:127.0.0.1:{port}", "--initial-depth", "5", "--speedup", str(speedup),
                           "--json", str(tmp / "vehicle.json")], log_path=tmp / "vehicle.log")
     bridge = None
     samples = []                                  # (wall since start, daemon rss kB, daemon cpu s, vehicle rss, cpu)
     try:
         time.sleep(1.0)
-        bridge = sitl.start(["-m", "bridge.cli", "run", "--config", str(bcfg), "--speedup", str(speedup),
+        bridge = harness.start(["-m", "bridge.cli", "run", "--config", str(bcfg), "--speedup", str(speedup),
                              "--duration", str(duration_s), "--stats", str(stats_f), "--log-dir", str(logdir)],
                             log_path=tmp / "bridge.log")
         t0 = time.monotonic()
@@ -69,8 +67,8 @@ def run_soak(hours: float, speedup: float, tmp: Path, rate_hz: float = 10.0) -> 
             raise RuntimeError(f"soak: the daemon did not stop after {limit:.0f} s")
     finally:
         if bridge is not None:
-            sitl.stop(bridge)
-        sitl.stop(vehicle)
+            harness.stop(bridge)
+        harness.stop(vehicle)
     if bridge.returncode != 0:
         raise RuntimeError(f"soak: depth-bridge exited {bridge.returncode}: {(tmp / 'bridge.log').read_text()[-800:]}")
     st = json.loads(stats_f.read_text())

@@ -1,7 +1,7 @@
 """Start-up time and resident memory of the daemon, against issue 16's targets, before and after.
 
-    .venv/bin/python bench/run.py --only startup
-    .venv/bin/python bench/startup.py [--runs N] [--flight-s S] [--quick]
+    .venv/bin/python -m bench.run --only startup
+    .venv/bin/python -m bench.startup [--runs N] [--flight-s S] [--quick]
 
 What is measured, for each shipped daemon config (config/bridge.toml:
 MAVLink alone; bridge-zenoh.toml: MAVLink and Zenoh telemetry;
@@ -30,7 +30,7 @@ Two versions of the code run alternately, run by run, so that the machine's
 drift falls on both: "before", the last commit with scipy on the daemon's
 path (``BEFORE``, exported from git into a temporary directory), and
 "after", this checkout.  Each runs its own daemon, vehicle and configs
-with the same Python and packages, with its tree first on sys.path and
+with the same Python and packages, its tree first on PYTHONPATH and
 none of pymavlink's environment variables inherited from this process.
 Figures are medians over the runs with their range; each "after" median is
 judged against its target.  Registered in bench/run.py as "startup".
@@ -49,13 +49,11 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
+from bench.before_after import export
+from bench.procfs import hwm_kb, listening, rss_kb
+from sim import harness
 
-from bench.before_after import export  # noqa: E402
-from bench.procfs import hwm_kb, listening, rss_kb  # noqa: E402
-from sim import sitl  # noqa: E402
+ROOT = Path(__file__).resolve().parent.parent
 
 # The parent of 1d25525 ("Controller design without scipy at run time"): the daemon imported
 # scipy.signal through controller.design.
@@ -78,7 +76,7 @@ _FLOOR_INTERPRETER = "import time; print(repr(time.monotonic()))"
 
 
 def _env(root: Path) -> dict:
-    """This process's environment for a version's programs: its tree first on sys.path, and
+    """This process's environment for a version's programs: its tree first on PYTHONPATH, and
     pymavlink's dialect and protocol variables removed (pymavlink sets them in the
     environment of whoever imports it, and each version chooses its own)."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("MAVLINK")}
@@ -140,12 +138,12 @@ def _stop(p: subprocess.Popen) -> None:
 def run_once(root: Path, config: str, tmp: Path, flight_s: float, router_port: int | None) -> dict:
     """One daemon of one version on one config, against its own vehicle: first tick, control, VmHWM."""
     env = _env(root)
-    uport = sitl.free_udp_port()
+    uport = harness.free_udp_port()
     vargs = [sys.executable, "-m", "sim.cli", "vehicle", "--endpoint", f"udpin:127.0.0.1:{uport}"]
     over: dict[str, dict] = {"log": {"summary_period_s": 3600.0}}
     ready = [("udp", uport)]
     if config == "bridge-can.toml":
-        hub = sitl.free_tcp_port()
+        hub = harness.free_tcp_port()
         vargs += ["--can", "--can-hub", str(hub)]
         over["can"] = {"port": hub}
         ready.append(("tcp", hub))
@@ -153,7 +151,7 @@ def run_once(root: Path, config: str, tmp: Path, flight_s: float, router_port: i
         over["mavlink"] = {"endpoint": f"udpout:127.0.0.1:{uport}"}
     if config == "bridge-zenoh.toml":
         over["zenoh"] = {"connect": [f"tcp/127.0.0.1:{router_port}"]}
-    cfg = sitl.write_config(tmp / "bridge.toml", base=root / "config" / config, **over)
+    cfg = harness.write_config(tmp / "bridge.toml", base=root / "config" / config, **over)
     trace, log = tmp / "trace.csv", tmp / "daemon.log"
     with open(tmp / "vehicle.log", "w") as vlog:
         vehicle = subprocess.Popen(vargs, cwd=root, env=env, stdout=vlog, stderr=subprocess.STDOUT)
@@ -225,7 +223,7 @@ def bench_startup(opts) -> dict:
             compileall.compile_dir(str(root / pkg), quiet=1)
     res = {v: {"floor": [], **{c: [] for c in CONFIGS}} for v, _ in versions}
     failures: list[str] = []
-    zport = sitl.free_tcp_port()
+    zport = harness.free_tcp_port()
     with open(tmp / "router.log", "w") as rlog:
         router = subprocess.Popen([sys.executable, "-m", "bridge.watch", "watch", "--listen", f"tcp/127.0.0.1:{zport}",
                                    "--quiet"], cwd=ROOT, env=_env(ROOT), stdout=rlog, stderr=subprocess.STDOUT)

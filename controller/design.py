@@ -10,7 +10,7 @@ this module imports neither numpy nor scipy, so a daemon that builds a
 controller loads neither for it.  numpy is imported inside the functions
 that only analysis uses (frequency responses on arrays, TF products and
 sums, ``as_sos``), scipy only to factor a TF given without its zeros and
-poles.  tests/test_design.py checks the closed forms against scipy.signal.
+poles.  tests/controller/test_design.py checks the closed forms against scipy.signal.
 
 Units: depth error in m, forces in N, ballast flow in kg/s, time in s.
 Force and depth are positive down.
@@ -396,7 +396,7 @@ def bilinear_zpk(zeros: Sequence[float], poles: Sequence[float], gain: float,
     for each pole beyond the zeros) to z = -1, and the gain becomes
     k prod(2 fs - z) / prod(2 fs - p), so that the response at s = 0 and at
     z = 1 agree.  The same operations in the same order as scipy, so the
-    same floats (tests/test_design.py compares them).
+    same floats (tests/controller/test_design.py compares them).
     """
     fs = float(fs_hz)
     if not fs > 0.0 or math.isinf(fs):

@@ -87,7 +87,7 @@ def _dare_doubling(F, Q, r: float, max_doublings: int = 100) -> list[list[float]
     longer moves any entry of H by more than 1e-15 of its scale
     sqrt(H_ii H_jj).  It is the equation scipy.linalg.solve_discrete_are
     (F', H', Q, r) solves; on this one, whose entries span q T^5 to 1/r,
-    the doubling is the more accurate of the two (tests/test_design.py
+    the doubling is the more accurate of the two (tests/controller/test_design.py
     compares both with a 50-digit solution where they differ).
     """
     a = [[F[j][i] for j in range(3)] for i in range(3)]          # A = F'

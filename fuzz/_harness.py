@@ -5,7 +5,7 @@ AssertionError from an invariant it checks) on a bug.  ``run`` catches it,
 saves the input under out/fuzz/crashes/, prints one ``FUZZ-CRASH`` line
 per new signature (exception type and the innermost project frame) and
 goes on, so one run of N inputs reports every distinct crash it met
-(fuzz/run.py collects the lines).  A native crash (a signal) ends the
+(fuzz.run collects the lines).  A native crash (a signal) ends the
 process; libFuzzer saves that input itself (-artifact_prefix).
 """
 from __future__ import annotations
@@ -18,9 +18,7 @@ import traceback
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-OUT = Path(os.environ.get("FUZZ_OUT", ROOT / "out" / "fuzz"))        # fuzz/run.py --out sets it
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
+OUT = Path(os.environ.get("FUZZ_OUT", ROOT / "out" / "fuzz"))        # fuzz.run --out sets it
 os.environ.setdefault("MAVLINK20", "1")
 logging.disable(logging.CRITICAL)      # bad input is logged once per kind: noise at thousands of inputs a second
 
@@ -57,7 +55,7 @@ class Recorder:
 
 
 def main(name: str, target, seeds=()) -> None:
-    """``python fuzz/fuzz_X.py [libFuzzer flags] [CORPUS_DIR | INPUT_FILE...]``: an empty corpus dir gets
+    """``python -m fuzz.fuzz_X [libFuzzer flags] [CORPUS_DIR | INPUT_FILE...]``: an empty corpus dir gets
     the seeds; input files (a saved crash) are run once each."""
     import atheris
     dirs = [a for a in sys.argv[1:] if not a.startswith("-")]

@@ -10,21 +10,19 @@ BadFrame, with a documented reason; every frame lands in exactly one
 counter; only a depth within [min_m, max_m] reaches the validator; a
 command the vehicle accepts is within its DBC range; receiving never sends.
 
-    python fuzz/fuzz_can.py -runs=10000 out/fuzz/corpus/can
+    python -m fuzz.fuzz_can -runs=10000 out/fuzz/corpus/can
 """
 from __future__ import annotations
 
 import math
 import os
-import sys
 import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _harness import main  # noqa: E402
+import atheris
 
-import atheris  # noqa: E402
+from fuzz._harness import main
 
 with atheris.instrument_imports(include=["bridge"]):
     from bridge.common.dbc import RxChecker
@@ -34,7 +32,7 @@ with atheris.instrument_imports(include=["bridge"]):
     from bridge.transports.can import CanTransport
 import can  # noqa: E402
 
-from sim import sitl  # noqa: E402
+from sim import harness  # noqa: E402
 
 REASONS = {"error_frame", "remote_frame", "unknown_id", "foreign_sender", "dlc", "decode", "range",
            "counter_repeat", "counter_stale", "sensor_status"}
@@ -44,7 +42,7 @@ MIN_M, MAX_M = -1.0, 300.0
 class Rig:
     def __init__(self):
         tmp = Path(tempfile.mkdtemp(prefix="fuzz-can-"))
-        self.cfg = DaemonConfig(sitl.write_config(
+        self.cfg = DaemonConfig(harness.write_config(
             tmp / "can.toml", mavlink={"endpoint": ""}, depth={"source": "CAN", "min_m": MIN_M, "max_m": MAX_M},
             outputs={"actuators": "can"}, can={"interface": "virtual", "channel": f"fuzz-can-{os.getpid()}"}))
         self.val = DepthValidator(MIN_M, MAX_M, 3.0, 1.0)

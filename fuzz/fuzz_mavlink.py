@@ -9,20 +9,18 @@ nothing escapes ``_drain``; a depth sample the validator took is finite and
 within [min_m, max_m]; a parameter write that was taken is within the
 schema's range; a setpoint passed on is finite.
 
-    python fuzz/fuzz_mavlink.py -runs=10000 out/fuzz/corpus/mavlink
+    python -m fuzz.fuzz_mavlink -runs=10000 out/fuzz/corpus/mavlink
 """
 from __future__ import annotations
 
 import math
 import struct
-import sys
 import tempfile
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _harness import main  # noqa: E402
+import atheris
 
-import atheris  # noqa: E402
+from fuzz._harness import main
 
 with atheris.instrument_imports(include=["bridge"]):
     from bridge.common.mavlink_codec import depth_to_pressure_hpa, mavlink
@@ -30,7 +28,7 @@ with atheris.instrument_imports(include=["bridge"]):
     from bridge.depth import DepthValidator
     from bridge.params import BY_NAME, PARAMS, from_wire, to_wire
     from bridge.transports.mavlink import HANDLED, MavlinkNode
-from sim import sitl  # noqa: E402
+from sim import harness  # noqa: E402
 
 MIN_M, MAX_M = -1.0, 300.0
 IDS = sorted(mavlink.mavlink_map)
@@ -51,8 +49,8 @@ def frame(msgid: int, payload: bytes, sysid: int, compid: int, seq: int) -> byte
 class Rig:
     def __init__(self):
         tmp = Path(tempfile.mkdtemp(prefix="fuzz-mavlink-"))
-        port = sitl.free_udp_port()
-        self.cfg = DaemonConfig(sitl.write_config(tmp / "b.toml", mavlink={"endpoint": f"udpin:127.0.0.1:{port}"},
+        port = harness.free_udp_port()
+        self.cfg = DaemonConfig(harness.write_config(tmp / "b.toml", mavlink={"endpoint": f"udpin:127.0.0.1:{port}"},
                                                   depth={"min_m": MIN_M, "max_m": MAX_M}))
         self.validator = DepthValidator(MIN_M, MAX_M, 3.0, 1.0)
         self.clock = [0.0]

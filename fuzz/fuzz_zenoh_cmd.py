@@ -12,20 +12,18 @@ raises nothing but CommandError, with a known kind; a command it takes is
 daemon takes is within [0, max_depth_m] and ends clamped to the setpoint
 limits.
 
-    python fuzz/fuzz_zenoh_cmd.py -runs=10000 out/fuzz/corpus/zenoh_cmd
+    python -m fuzz.fuzz_zenoh_cmd -runs=10000 out/fuzz/corpus/zenoh_cmd
 """
 from __future__ import annotations
 
 import json
 import math
-import sys
 import tempfile
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _harness import ROOT, main  # noqa: E402
+import atheris
 
-import atheris  # noqa: E402
+from fuzz._harness import ROOT, main
 
 with atheris.instrument_imports(include=["bridge"]):
     from bridge.common.errors import CommandError
@@ -36,7 +34,7 @@ with atheris.instrument_imports(include=["bridge"]):
     from bridge.depth import DepthValidator
     from bridge.setpoint import Setpoint
     from bridge.transports.zenoh import ZenohTransport
-from sim import sitl  # noqa: E402
+from sim import harness  # noqa: E402
 
 NAMES = list(COMMANDS) + ["*", "**", "dive", "Setpoint", ""]
 KINDS = {"malformed", "invalid", "unknown_command", "busy"}
@@ -89,7 +87,7 @@ class Rig:
         tmp = Path(tempfile.mkdtemp(prefix="fuzz-zenoh-"))
         (tmp / "zenoh-vehicle-commands.json5").write_text((ROOT / "config" / "zenoh-vehicle-commands.json5").read_text())
         (tmp / "zenoh-users.txt").write_text("shore:pw\n")
-        self.cfg = DaemonConfig(sitl.write_config(
+        self.cfg = DaemonConfig(harness.write_config(
             tmp / "z.toml", base=ROOT / "config" / "bridge-zenoh.toml",
             setpoint={"source": "zenoh", "depth_m": 3.0, "min_m": 0.0, "max_m": 8.0}, failsafe={"max_depth_m": 20.0},
             zenoh={"enabled": True, "config_file": "zenoh-vehicle-commands.json5", "commands": True,

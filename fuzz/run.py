@@ -1,6 +1,6 @@
 """Run every atheris harness for a fixed number of inputs; write what was tried and what broke.
 
-    python fuzz/run.py [--runs 20000] [--only mavlink can zenoh_cmd] [--seed 1] [--fresh] [--out out/fuzz]
+    python -m fuzz.run [--runs 20000] [--only mavlink can zenoh_cmd] [--seed 1] [--fresh] [--out out/fuzz]
 
 Each harness (fuzz/fuzz_<name>.py) runs in its own process with libFuzzer's
 ``-runs=N`` and a fixed ``-seed``, on a corpus kept in OUT/corpus/<name> (seeded
@@ -37,7 +37,7 @@ def run_one(name: str, runs: int, seed: int, out: Path, timeout_s: float) -> dic
     crashes = out / "crashes"
     corpus.mkdir(parents=True, exist_ok=True)
     crashes.mkdir(parents=True, exist_ok=True)
-    cmd = [sys.executable, str(HERE / f"fuzz_{name}.py"), f"-runs={runs}", f"-seed={seed}", "-timeout=10",
+    cmd = [sys.executable, "-m", f"fuzz.fuzz_{name}", f"-runs={runs}", f"-seed={seed}", "-timeout=10",
            "-rss_limit_mb=3072", "-print_final_stats=1", f"-artifact_prefix={crashes}/{name}-", str(corpus)]
     t0 = time.monotonic()
     try:
@@ -81,7 +81,7 @@ def main(argv=None) -> int:
     try:
         import atheris  # noqa: F401
     except ImportError:
-        print("fuzz/run.py: atheris is not installed (pip install -e '.[fuzz]')", file=sys.stderr)
+        print("fuzz.run: atheris is not installed (pip install -e '.[fuzz]')", file=sys.stderr)
         return 2
     a.out.mkdir(parents=True, exist_ok=True)
     if a.fresh:

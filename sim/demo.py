@@ -18,7 +18,7 @@ from pathlib import Path
 from .metrics import figures
 from .plot import plot_runs
 from .scenarios import SCENARIOS, RunResult, run
-from .sitl import free_tcp_port, free_udp_port, from_first_control, read_trace, start, stop, write_config
+from .harness import free_tcp_port, free_udp_port, from_first_control, read_trace, start, stop, write_config
 from .vehicle_config import load_vehicle
 
 FIGS = ("rms_error_m", "max_abs_error_m", "final_error_m", "thruster_impulse_n_s", "pwm_changes",

@@ -7,7 +7,7 @@ or parameter added there reaches the docs by running
 
     python -m sim.reference --write docs
 
-tests/test_reference.py fails when the committed pages differ from what
+tests/sim/test_reference.py fails when the committed pages differ from what
 this module renders.
 """
 from __future__ import annotations
@@ -76,7 +76,10 @@ def _type(k: Key) -> str:
     kinds = k.type if isinstance(k.type, tuple) else (k.type,)
     name = " or ".join(_TYPE_NAMES.get(t, t.__name__) for t in kinds)
     if k.item_type is not None:
-        name = f"list of {_TYPE_NAMES.get(k.item_type, k.item_type.__name__)}"
+        items = k.item_type if isinstance(k.item_type, tuple) else (k.item_type,)
+        if float in items:
+            items = tuple(t for t in items if t is not int)     # an integer passes for a number
+        name = "list of " + " or ".join(_TYPE_NAMES.get(t, t.__name__) for t in items)
     return name
 
 

@@ -1,30 +1,20 @@
 """Shared fixtures: real processes on 127.0.0.1 with free ports, always cleaned up."""
 import os
-import sys
-import time
-from pathlib import Path
 
 import pytest
 
+from sim import harness
+from tests.support.zenoh import CONFIG, GUEST_PW, SHORE_PW, Collector, Sessions, daemon_config
+
 os.environ.setdefault("MAVLINK20", "1")
-ROOT = Path(__file__).resolve().parent.parent
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
-
-from sim import sitl  # noqa: E402
 
 
-class Procs:
-    def __init__(self, tmp: Path):
+class Procs(harness.Procs):
+    """sim/harness.py's process harness, logs in the test's tmp dir, with the two programs' command lines."""
+
+    def __init__(self, tmp):
+        super().__init__(tmp)
         self.tmp = tmp
-        self.procs = []
-
-    def start(self, args, name):
-        log = self.tmp / f"{name}.log"
-        p = sitl.start(args, log_path=log)
-        p.name, p.log = name, log
-        self.procs.append(p)
-        return p
 
     def vehicle(self, port, *extra, name="vehicle"):
         return self.start(["-m", "sim.cli", "vehicle", "--endpoint", f"udpin:127.0.0.1:{port}",
@@ -39,15 +29,7 @@ class Procs:
         """Until the daemon has logged its start (it then ticks): fault windows count from the
         vehicle's start, so a test that times a fault starts the daemon first and the vehicle
         after this, wherever the machine's load puts the daemon's own start."""
-        assert sitl.wait_for(lambda: "depth-bridge:" in self.log(name), timeout_s), self.log(name)
-
-    def log(self, name):
-        p = self.tmp / f"{name}.log"
-        return p.read_text() if p.exists() else ""
-
-    def stop_all(self):
-        for p in reversed(self.procs):
-            sitl.stop(p)
+        assert self.wait_log(name, "depth-bridge:", timeout_s), self.log(name)
 
 
 @pytest.fixture
@@ -72,16 +54,6 @@ def mav_client():
         c.close()
 
 
-def recv_until(conn, pred, timeout_s):
-    """Receive until pred(msg) is true; returns the message or None."""
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        m = conn.recv_match(blocking=True, timeout=0.1)
-        if m is not None and m.get_type() != "BAD_DATA" and pred(m):
-            return m
-    return None
-
-
 @pytest.fixture
 def hub():
     """A socketcand relay on 127.0.0.1 and a free port, stopped after the test."""
@@ -89,3 +61,36 @@ def hub():
     h = CanHub("127.0.0.1", 0).start()
     yield h
     h.stop()
+
+
+@pytest.fixture
+def zs():
+    """Zenoh sessions opened through tests/support/zenoh.py (loopback, discovery off), closed after the test."""
+    z = Sessions()
+    yield z
+    z.close_all()
+
+
+@pytest.fixture
+def commanded(procs, tmp_path, zs):
+    """A daemon taking commands (peer: listening with auth + ACL, and a client link to the test's router)."""
+    pv, pr, uport = harness.free_tcp_port(), harness.free_tcp_port(), harness.free_udp_port()
+    text = (CONFIG / "zenoh-vehicle-commands.json5").read_text()
+    text = text.replace("tcp/127.0.0.1:7448", f"tcp/127.0.0.1:{pv}").replace("tcp/127.0.0.1:7447",
+                                                                               f"tcp/127.0.0.1:{pr}")
+    (tmp_path / "zenoh-vehicle-commands.json5").write_text(text)
+    (tmp_path / "zenoh-users.txt").write_text(f"shore:{SHORE_PW}\nguest:{GUEST_PW}\n")
+    (tmp_path / "zenoh-users.txt").chmod(0o600)
+    (tmp_path / "shore.pw").write_text(SHORE_PW + "\n")
+    (tmp_path / "wrong.pw").write_text("not-the-password\n")
+    (tmp_path / "guest.pw").write_text(GUEST_PW + "\n")
+    zs.router(pr)
+    col = Collector(zs.client(pr), "auv/auv1/depth/telemetry", "auv/auv1/depth/events")
+    procs.vehicle(uport, "--initial-depth", "3")
+    cfg = daemon_config(tmp_path, uport, setpoint={"source": "zenoh", "depth_m": 3.0, "min_m": 0.0, "max_m": 8.0},
+                        failsafe={"max_depth_m": 20.0},
+                        zenoh={"config_file": "zenoh-vehicle-commands.json5", "commands": True,
+                               "mode": None, "connect": None, "listen": None})
+    b = procs.bridge(cfg)
+    assert col.wait(lambda c: len(c.records("telemetry")) > 10, 10), procs.log("bridge")
+    return {"pv": pv, "pr": pr, "col": col, "tmp": tmp_path, "bridge": b}

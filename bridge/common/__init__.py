@@ -1,7 +1,7 @@
 """The floor: what both ends of a link must agree on, shared by the daemon and the simulator.
 
 The simulator (sim/) imports these modules and controller/, never the
-daemon's own (bridge/*.py, bridge/transports/); tests/test_layering.py
+daemon's own (bridge/*.py, bridge/transports/); tests/bridge/test_layering.py
 checks that.  Nothing here imports the daemon, and each bus library
 (pymavlink's mavutil, cantools, python-can, zenoh) is imported on first use.
 

@@ -1,0 +1,435 @@
+"""A hostile world: junk floods, strangers on the link, a second instance, clock steps, stalls.
+
+The link accepts only its peer (bridge/transports/mavlink_udp.py UdpPeer): a udpin link
+locks to the address the autopilot's valid heartbeat came from, a udpout
+socket is connected to its address, and everything else is counted and
+dropped unread.  Arrival times survive a step of the wall clock
+(ArrivalClock).  After a stall the loop reads everything that came.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import random
+import re
+import signal
+import socket
+import sys
+import time
+
+import pytest
+
+from bridge.common.clock import Clock
+from bridge.common.mavlink_codec import connect, depth_to_pressure_hpa, mavlink
+from bridge.daemon_config import DaemonConfig
+from bridge.depth import DepthValidator
+from bridge.transports import mavlink_udp
+from bridge.transports.mavlink import MavlinkNode
+from sim import harness
+from tests.support.daemon import bridge_cfg, wait_exit
+
+linux_only = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="SIOCGSTAMPNS is Linux's")
+ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED | mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+
+
+def make_node(tmp_path, endpoint, **sections):
+    sections["mavlink"] = {"endpoint": endpoint, **sections.get("mavlink", {})}
+    cfg = DaemonConfig(harness.write_config(tmp_path / "b.toml", **sections))
+    clock = Clock()
+    validator = DepthValidator(-1.0, 300.0, 3.0, 1.0)
+    return MavlinkNode(cfg, validator, clock.now, from_monotonic=clock.from_monotonic), validator, clock
+
+
+def drain(node, passes=3):
+    for _ in range(passes):
+        time.sleep(0.01)
+        node.service(0.0)
+
+
+def addr_of(c):
+    """Where a pymavlink udpout client's datagrams come from (it binds 0.0.0.0: loopback here)."""
+    return ("127.0.0.1", c.port.getsockname()[1])
+
+
+def heartbeat(c):
+    c.mav.heartbeat_send(mavlink.MAV_TYPE_SUBMARINE, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, ARMED, 19, 4)
+
+
+def send_depth(c, depth_m, stamp_ms=1000):
+    c.mav.scaled_pressure2_send(stamp_ms, depth_to_pressure_hpa(depth_m, 1013.25, 1025.0, 9.81), 0.0, 1500)
+
+
+@pytest.fixture
+def udpin(tmp_path):
+    port = harness.free_udp_port()
+    node, validator, clock = make_node(tmp_path, f"udpin:127.0.0.1:{port}")
+    ap = connect(f"udpout:127.0.0.1:{port}", 1, 1)
+    yield node, validator, clock, ap, port
+    ap.close()
+    node.close()
+
+
+def test_udpin_listens_to_the_autopilot_alone_once_its_heartbeat_came(udpin, caplog):
+    node, validator, _, ap, port = udpin
+    heartbeat(ap)
+    drain(node)
+    peer = node.peers[node.ap]
+    assert peer.peer == addr_of(ap)
+    # A stranger with a well-formed depth message of the right system: not even parsed.
+    evil = connect(f"udpout:127.0.0.1:{port}", 1, 1)
+    try:
+        rejected = dict(validator.rejected)
+        accepted = validator.accepted
+        send_depth(evil, 42.0)
+        drain(node)
+        assert node.counters()["rx_foreign"] == 1
+        assert validator.accepted == accepted and dict(validator.rejected) == rejected
+        # Many senders: none of them joins pymavlink's client list, so nothing is written to them.
+        senders = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(64)]
+        try:
+            with caplog.at_level(logging.WARNING, logger="depth-bridge"):
+                for s in senders:
+                    s.sendto(os.urandom(40), ("127.0.0.1", port))
+                drain(node)
+            assert node.counters()["rx_foreign"] == 65
+            assert node.ap.clients == {addr_of(ap)}
+            node.ap.mav.heartbeat_send(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+            for s in senders:
+                s.setblocking(False)
+                with pytest.raises(BlockingIOError):
+                    s.recv(512)
+            # The flood is logged at a bounded rate: one line, not one per datagram.
+            lines = [r for r in caplog.records if "ignored datagrams from" in r.getMessage()]
+            assert len(lines) == 1
+        finally:
+            for s in senders:
+                s.close()
+        # The autopilot itself is still heard.
+        send_depth(ap, 5.0, 2000)
+        drain(node)
+        assert validator.accepted == accepted + 1
+        assert validator.latest.depth_m == pytest.approx(5.0, abs=1e-3)
+    finally:
+        evil.close()
+
+
+def test_junk_is_dropped_before_the_parser_and_counted(udpin):
+    node, validator, _, ap, port = udpin
+    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        rng = random.Random(3)
+        junk = [bytes([rng.choice([b for b in range(256) if b not in (0xFD, 0xFE)])]) + os.urandom(rng.randint(0, 279))
+                for _ in range(50)]
+        for d in junk:
+            raw.sendto(d, ("127.0.0.1", port))
+        drain(node)
+        c = node.counters()
+        assert c["rx_junk"] == 50 and c.get("rx", 0) == 0 and c.get("bad_bad_data", 0) == 0
+    finally:
+        raw.close()
+
+
+def test_a_silent_autopilot_may_be_replaced_by_a_valid_heartbeat_from_a_new_port(tmp_path):
+    port = harness.free_udp_port()
+    node, _, _ = make_node(tmp_path, f"udpin:127.0.0.1:{port}", failsafe={"heartbeat_timeout_s": 0.5})
+    first = connect(f"udpout:127.0.0.1:{port}", 1, 1)
+    second = connect(f"udpout:127.0.0.1:{port}", 1, 1)          # the autopilot restarted, a new source port
+    try:
+        heartbeat(first)
+        drain(node)
+        heartbeat(second)
+        drain(node)
+        peer = node.peers[node.ap]
+        assert peer.peer == addr_of(first)             # the first still speaks: not replaced
+        time.sleep(0.6)
+        heartbeat(second)
+        drain(node)
+        assert peer.peer == addr_of(second) and node.ap.clients == {peer.peer}
+    finally:
+        first.close()
+        second.close()
+        node.close()
+
+
+def test_a_configured_peer_is_the_only_one_ever_heard(tmp_path):
+    port = harness.free_udp_port()
+    ap = connect(f"udpout:127.0.0.1:{port}", 1, 1)
+    ap.mav.heartbeat_send(0, 0, 0, 0, 0)             # binds its port, so it can be named
+    ap_port = ap.port.getsockname()[1]
+    node, _, _ = make_node(tmp_path, f"udpin:127.0.0.1:{port}", mavlink={"peer": f"127.0.0.1:{ap_port}"})
+    other = connect(f"udpout:127.0.0.1:{port}", 1, 1)
+    try:
+        heartbeat(other)
+        drain(node)
+        assert node.peers[node.ap].peer == ("127.0.0.1", ap_port) and node.counters()["rx_foreign"] == 1
+        heartbeat(ap)
+        drain(node)
+        assert node.ap_heartbeat_t is not None
+    finally:
+        other.close()
+        ap.close()
+        node.close()
+
+
+def test_udpout_is_connected_so_a_stranger_never_reaches_the_daemon(tmp_path):
+    vehicle = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    vehicle.bind(("127.0.0.1", 0))
+    node, validator, _ = make_node(tmp_path, f"udpout:127.0.0.1:{vehicle.getsockname()[1]}")
+    stranger = connect("udpout:127.0.0.1:9", 1, 1)
+    try:
+        local = node.ap.port.getsockname()
+        assert local[0] == "127.0.0.1"                  # bound where it talks: loopback, not 0.0.0.0
+        frame = stranger.mav.scaled_pressure2_encode(1000, depth_to_pressure_hpa(9.0, 1013.25, 1025.0, 9.81),
+                                                     0.0, 1500).pack(stranger.mav)
+        stranger.port.sendto(frame, local)
+        drain(node)
+        assert validator.accepted == 0 and node.counters().get("rx", 0) == 0
+        vehicle.sendto(frame, local)                    # the same frame from the vehicle: taken
+        drain(node)
+        assert validator.accepted == 1
+    finally:
+        stranger.close()
+        vehicle.close()
+        node.close()
+
+
+@linux_only
+@pytest.mark.parametrize("step_s", [2.0, -2.0, 3600.0])
+def test_a_wall_clock_step_between_arrival_and_read_does_not_age_the_sample(udpin, monkeypatch, caplog, step_s):
+    """Emulated as in the reproduction: the datagram is stamped by the kernel on the old wall
+    clock, and the daemon reads it after the wall clock moved by step_s."""
+    node, validator, clock, ap, _ = udpin
+    heartbeat(ap)
+    drain(node)                                     # one pass before the step: the offset is known
+    time.sleep(0.05)                                # stamping switched on for the stack
+    send_depth(ap, 5.0, 1000)
+    time.sleep(0.02)
+    real = time.time
+    monkeypatch.setattr(mavlink_udp.time, "time", lambda: real() + step_s)
+    with caplog.at_level(logging.WARNING, logger="depth-bridge"):
+        node.service(clock.now())
+    age = clock.now() - validator.latest.t_s
+    assert 0.0 <= age < 0.2, age
+    assert node.counters()["clock_steps"] == 1
+    assert any(f"the wall clock stepped by {step_s:+.3f} s" in r.getMessage() for r in caplog.records)
+    send_depth(ap, 5.0, 1100)                        # and after the step, samples are dated right too
+    time.sleep(0.02)
+    node.service(clock.now())
+    age = clock.now() - validator.latest.t_s
+    assert 0.0 <= age < 0.1, age
+
+
+# --- the real daemon beside the simulated vehicle ------------------------------------------------
+
+SPEEDUP = 2.0
+
+
+def _pair(procs, tmp_path, link):
+    """The daemon and the vehicle, in control; returns (daemon process, the port to flood)."""
+    sp = {"source": "fixed", "depth_m": 3.0}
+    if link == "udpin":                            # as config/bridge-ardusub.toml: the vehicle sends to us
+        dport = harness.free_udp_port()
+        cfg = harness.write_config(tmp_path / "bridge.toml", mavlink={"endpoint": f"udpin:127.0.0.1:{dport}",
+                                                                   "arm": True, "mode": "MANUAL"}, setpoint=sp)
+        b = procs.bridge(cfg, "--speedup", str(SPEEDUP))
+        procs.wait_running()
+        procs.start(["-m", "sim.cli", "vehicle", "--endpoint", f"udpout:127.0.0.1:{dport}", "--speedup",
+                     str(SPEEDUP), "--initial-depth", "3"], "vehicle")
+    else:                                          # as config/bridge.toml: we send to the vehicle
+        port = harness.free_udp_port()
+        procs.vehicle(port, "--initial-depth", "3", "--speedup", str(SPEEDUP))
+        b = procs.bridge(bridge_cfg(tmp_path, port, setpoint=sp), "--speedup", str(SPEEDUP))
+    assert harness.wait_for(lambda: "in control at" in procs.log("bridge"), 60), procs.log("bridge")
+    if link == "udpin":
+        assert harness.wait_for(lambda: "listening to 127.0.0.1:" in procs.log("bridge"), 30), procs.log("bridge")
+        return b, dport
+    return b, _udp_ports_of(b.pid)[0]
+
+
+def _udp_ports_of(pid):
+    """The local ports of a process's UDP sockets (from /proc: its fds' inodes in /proc/net/udp)."""
+    inodes = set()
+    for fd in os.listdir(f"/proc/{pid}/fd"):
+        try:
+            target = os.readlink(f"/proc/{pid}/fd/{fd}")
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            inodes.add(target[8:-1])
+    ports = []
+    with open("/proc/net/udp") as f:
+        for line in f.readlines()[1:]:
+            cols = line.split()
+            if cols[9] in inodes:
+                ports.append(int(cols[1].split(":")[1], 16))
+    return ports
+
+
+FLOOD_PER_S = 50_000          # the reproduction's rate
+
+
+def _flood(port, seconds, n_senders):
+    """Random 1-280-byte datagrams from n_senders source ports, FLOOD_PER_S of them a second."""
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n_senders)]
+    rng = random.Random(1)
+    blobs = [os.urandom(rng.randint(1, 280)) for _ in range(512)]
+    t0 = time.monotonic()
+    sent, i, end = 0, 0, t0 + seconds
+    try:
+        while time.monotonic() < end:
+            ahead = sent / FLOOD_PER_S - (time.monotonic() - t0)
+            if ahead > 0:
+                time.sleep(ahead)
+            for _ in range(256):
+                try:
+                    socks[i % n_senders].sendto(blobs[i & 511], ("127.0.0.1", port))
+                    sent += 1
+                except OSError:
+                    pass
+                i += 1
+    finally:
+        for s in socks:
+            s.close()
+    return sent
+
+
+def _summaries(procs):
+    return len(re.findall(r"\| failsafe ", procs.log("bridge")))
+
+
+@pytest.mark.integration
+@pytest.mark.timing                   # it judges the loop's lateness after the flood: run alone
+@pytest.mark.parametrize("link, senders", [("udpin", 256), ("udpin", 1), ("udpout", 1)])
+def test_a_junk_flood_changes_nothing_and_the_loop_is_itself_a_second_after(procs, tmp_path, link, senders):
+    b, port = _pair(procs, tmp_path, link)
+    sent = _flood(port, 4.0, senders)
+    flood_end = time.monotonic()
+    assert sent > 10000, sent
+    n = _summaries(procs)
+    assert harness.wait_for(lambda: _summaries(procs) >= n + 2, 30), procs.log("bridge")   # seconds of ticks after
+    b.send_signal(signal.SIGTERM)
+    assert wait_exit(b, 15) == 0
+    log = procs.log("bridge")
+    assert "failsafe entered" not in log.split("in control at", 1)[1], log
+    assert len(re.findall(r"ignored datagrams", log)) <= 4, log           # bounded, never per datagram
+    tr = harness.read_trace(tmp_path / "bridge.csv")
+    after = tr["start_mono_s"] > flood_end + 1.0
+    assert after.sum() >= 20, after.sum()
+    late_wall_s = tr["lateness_s"][after] / SPEEDUP
+    gaps = (tr["tx_mono_s"][after][1:] - tr["tx_mono_s"][after][:-1])
+    assert late_wall_s.max() < 0.05 and gaps.max() < 2.0 / (10 * SPEEDUP), (late_wall_s.max(), gaps.max())
+
+
+@pytest.mark.integration
+def test_a_stopped_daemon_resumes_without_a_false_failsafe(procs, tmp_path):
+    """SIGSTOP for 5 s, then SIGCONT: the loop reads all that came meanwhile (the socket holds
+    it) and the newest sample is current.  The vehicle's own failsafes are off: at 5 s without
+    overrides a real ArduSub would disarm (FS_PILOT_INPUT), which is not what this is about."""
+    port = harness.free_udp_port()
+    procs.vehicle(port, "--initial-depth", "3", "--sitl", "fs_pilot_input=0", "--sitl", "fs_gcs_enable=0")
+    b = procs.bridge(bridge_cfg(tmp_path, port, setpoint={"source": "fixed", "depth_m": 3.0}))
+    assert harness.wait_for(lambda: "in control at" in procs.log("bridge"), 60), procs.log("bridge")
+    b.send_signal(signal.SIGSTOP)
+    time.sleep(5.0)                                  # the stall under test, not a wait for readiness
+    b.send_signal(signal.SIGCONT)
+    n = _summaries(procs)
+    assert harness.wait_for(lambda: _summaries(procs) >= n + 1, 30), procs.log("bridge")
+    b.send_signal(signal.SIGTERM)
+    assert wait_exit(b, 15) == 0
+    log = procs.log("bridge")
+    assert "failsafe entered" not in log.split("in control at", 1)[1], log
+    assert "controller reset" not in log, log
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("source", ["mavlink", "paper"])
+def test_a_setpoint_flood_is_bounded_in_the_log_the_flight_log_and_statustext(procs, tmp_path, mav_client, source):
+    """Thousands of setpoints a second from the named sender: taken (source = mavlink) or refused
+    (source = paper), counted every one, and told at most once a second in each place."""
+    port, gport = harness.free_udp_port(), harness.free_udp_port()
+    procs.vehicle(port, "--initial-depth", "2", "--speedup", "2")
+    cfg = bridge_cfg(tmp_path, port, setpoint={"source": source, "depth_m": 2.0, "max_m": 8.0},
+                     mavlink={"gcs_endpoint": f"udpin:127.0.0.1:{gport}"})
+    logdir = tmp_path / "flight"
+    b = procs.bridge(cfg, "--speedup", "2", "--log-dir", str(logdir), "--stats", str(tmp_path / "stats.json"))
+    assert harness.wait_for(lambda: "in control at" in procs.log("bridge"), 60), procs.log("bridge")
+    gcs = mav_client(f"udpout:127.0.0.1:{gport}")
+    t0 = time.monotonic()
+    n = 0
+    while time.monotonic() - t0 < 3.0:
+        for _ in range(100):
+            z = 3.0 + (n % 40) * 0.1
+            gcs.mav.set_position_target_local_ned_send(0, 255, 191, mavlink.MAV_FRAME_LOCAL_NED, 0b110111111011,
+                                                       0, 0, z, 0, 0, 0, 0, 0, 0, 0, 0)
+            n += 1
+        time.sleep(0.01)
+    flood_s = time.monotonic() - t0
+    m = _summaries(procs)
+    assert harness.wait_for(lambda: _summaries(procs) >= m + 1, 30), procs.log("bridge")
+    b.send_signal(signal.SIGTERM)
+    assert wait_exit(b, 15) == 0
+    stats = json.loads((tmp_path / "stats.json").read_text())
+    told_most = flood_s + 3                                   # one a second, plus the edges
+    log = procs.log("bridge")
+    # Every one arrived and was counted; only the newest of each receive pass is decoded and
+    # applied (or refused): the others could never have mattered.
+    assert stats["transports"]["mavlink"]["setpoints_rx"] > 5000, stats["transports"]["mavlink"]
+    if source == "mavlink":
+        assert stats["setpoints_accepted"] >= 10, stats["setpoints_accepted"]
+        assert len(re.findall(r"setpoint from mavlink: ", log)) <= told_most, log
+        kind = "setpoint"
+    else:
+        assert stats["setpoints_refused"] >= 10, stats["setpoints_refused"]
+        assert len(re.findall(r"setpoint from mavlink ignored", log)) <= told_most, log
+        kind = "setpoint_refused"
+        texts = stats["transports"]["mavlink"].get("statustext_sent", 0)
+        assert texts <= told_most + 10, texts                 # the flood's, plus the start's and stop's
+    recs = [json.loads(x) for f in logdir.glob("flight-*.jsonl") for x in f.read_text().splitlines()]
+    events = [r for r in recs if r["type"] == "event" and r["kind"] == kind]
+    assert 1 <= len(events) <= told_most, len(events)
+    ticks = [r for r in recs if r["type"] == "tick"]
+    # The flood's cost is bounded (DRAIN_MAX messages a pass): the loop keeps its ticks.
+    assert stats["skipped_ticks"] <= 0.05 * stats["ticks"], stats
+    assert len(ticks) >= 0.9 * stats["ticks"]
+
+
+@pytest.mark.integration
+def test_a_second_daemon_for_the_same_vehicle_is_refused_and_the_first_flies_on(procs, tmp_path):
+    port = harness.free_udp_port()
+    procs.vehicle(port, "--initial-depth", "3", "--speedup", "2")
+    cfg = bridge_cfg(tmp_path, port, setpoint={"source": "fixed", "depth_m": 3.0})
+    first = procs.bridge(cfg, "--speedup", "2", "--log-dir", str(tmp_path / "flight"))
+    assert harness.wait_for(lambda: "in control at" in procs.log("bridge"), 60), procs.log("bridge")
+    second = procs.bridge(cfg, "--speedup", "2", "--log-dir", str(tmp_path / "flight"), name="bridge2")
+    assert second.wait(30) == 4, procs.log("bridge2")
+    words = procs.log("bridge2")
+    assert "another depth-bridge already commands this vehicle" in words and f"pid {first.pid}" in words, words
+    assert f"udpout:127.0.0.1:{port}" in words
+    n = _summaries(procs)
+    assert harness.wait_for(lambda: _summaries(procs) >= n + 1, 30)      # the first still in control
+    first.send_signal(signal.SIGTERM)
+    assert wait_exit(first, 15) == 0
+    assert len(list((tmp_path / "flight").glob("flight-*.jsonl"))) == 1   # the second opened nothing
+    # Once the first is gone, its lock is: a new daemon takes over.
+    third = procs.bridge(cfg, "--speedup", "2", "--duration", "4", name="bridge3")
+    assert third.wait(60) == 0, procs.log("bridge3")
+
+
+def test_the_instance_lock_is_exclusive_names_its_holder_and_leaves_no_file(tmp_path):
+    from bridge.common.errors import AlreadyRunning
+    from bridge.instance_lock import InstanceLock
+    a, b = InstanceLock("mavlink udpout:127.0.0.1:1 system 1", tmp_path), InstanceLock(
+        "mavlink udpout:127.0.0.1:1 system 1", tmp_path)
+    other = InstanceLock("mavlink udpout:127.0.0.1:2 system 1", tmp_path)
+    a.acquire()
+    other.acquire()                                  # another vehicle: its own lock
+    with pytest.raises(AlreadyRunning, match=f"pid {os.getpid()}, mavlink udpout:127.0.0.1:1 system 1"):
+        b.acquire()
+    a.release()
+    assert not a.path.exists()
+    b.acquire()                                      # free again once released
+    assert b.path.exists()
+    b.release()
+    other.release()
+    assert list(tmp_path.iterdir()) == []
