@@ -35,9 +35,11 @@ MAVLINK = Section("mavlink", (
     Key("mode", str, "", choices=("", "MANUAL", "STABILIZE", "ACRO"),
         doc="set this flight mode at start (MAV_CMD_DO_SET_MODE; \"\": leave the mode alone); the daemon "
             "commands thrust only in a mode where channel 3 is direct heave"),
-    Key("rc_echo_rate_hz", float, 5.0, 0.0, 50.0,
+    Key("rc_echo_rate_hz", float, 4.3, 0.0, 50.0,
         doc="ask for RC_CHANNELS at this rate and compare the thrust channel with what was sent, to see "
-            "another writer (a topside joystick); 0: do not watch"),
+            "another writer (a topside joystick); 0: do not watch.  Keep it off the loop rate's "
+            "harmonics (4.3 Hz against 10 or 20 Hz ticks): an echo locked to just after the daemon's own "
+            "write would show the other writer almost never"),
     Key("pilot_release_s", float, 5.0, 0.5, 600.0,
         doc="after another writer was seen on the thrust channel, take it back once the channel has "
             "rested at neutral this long"),

@@ -211,12 +211,12 @@ def test_a_topside_joystick_on_channel_3_is_seen_and_not_fought(procs, tmp_path,
     end = time.monotonic() + 30
     while time.monotonic() < end and "failsafe entered: pilot_override" not in procs.log("bridge"):
         topside.mav.manual_control_send(1, 0, 0, 800, 0, 0)   # stick up: z 0..1000, 500 neutral
-        time.sleep(0.05)                                       # a joystick's send period
+        time.sleep(0.04)                                       # a joystick's period (25 Hz)
     assert "failsafe entered: pilot_override" in procs.log("bridge"), procs.log("bridge")
     end = time.monotonic() + 30
     while time.monotonic() < end and "failsafe cleared: pilot_override" not in procs.log("bridge"):
         topside.mav.manual_control_send(1, 0, 0, 500, 0, 0)   # the stick at rest
-        time.sleep(0.05)
+        time.sleep(0.04)
     assert "failsafe cleared: pilot_override" in procs.log("bridge"), procs.log("bridge")
 
 
