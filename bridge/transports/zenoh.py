@@ -60,6 +60,7 @@ STATUS_QUEUE = 64               # status queries waiting for the next tick; more
 STATUS_WAIT_S = 1.0             # a status query the loop has not answered by then is answered with an error
 OPEN_TIMEOUT_MS = 1000          # a client's open() gives up after this and is retried
 RETRY_PERIOD_S = 1.0
+MATCH_WAIT_S = 1.0              # after an open, publishing waits this long at most for shore's subscriptions
 CLOSE_JOIN_S = 2.0
 
 TELEMETRY_FIELDS = ("schema", "kind", "vehicle", "seq", "t_s", "wall_time_s", "depth_m", "setpoint_m", "error_m",
@@ -402,10 +403,27 @@ class ZenohTransport(Transport):
         self._token = s.liveliness().declare_token(k["alive"])
         self._session = s
         self.c_pub["session_opens"] += 1
+        self._await_subscribers()
         log.info("zenoh: session %s open (%s; connect %s, listen %s): publishing on auv/%s/...%s",
                  s.zid(), self.mode, endpoints(self.zconf, "connect") or "-", endpoints(self.zconf, "listen") or "-",
                  self.vehicle, ", commands accepted" if self.commands else "")
         return True
+
+    def _await_subscribers(self) -> None:
+        """Hold the first puts of a new session until its router has told it of shore's
+        subscriptions (the publishers match), at most MATCH_WAIT_S: open() returns before that
+        exchange is done, and a put in between is dropped by the session, which would lose the
+        first record and the start event of every connection.  Records queue meanwhile (bounded);
+        with nobody subscribed the wait ends at the bound and publishing goes on."""
+        end = time.monotonic() + MATCH_WAIT_S
+        pubs = (self._pub_tel, self._pub_ev)
+        while time.monotonic() < end and not self._stopping.is_set():
+            try:
+                if all(p.matching_status.matching for p in pubs):
+                    return
+            except Exception:            # a session closing under us: publish as before
+                return
+            self._stopping.wait(0.01)
 
     def _discard_unsent(self) -> None:
         n = 0

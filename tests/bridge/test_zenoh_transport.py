@@ -388,3 +388,46 @@ def test_helpers_open_loopback_sessions_only():
         loopback("client", connect=["tcp/192.0.2.1:7447"])
     zc = loopback("router", listen=["tcp/127.0.0.1:7447"])
     assert _get(zc, "listen/endpoints") == ["tcp/127.0.0.1:7447"]
+
+
+def test_the_first_record_and_event_of_a_new_session_reach_shore(tmp_path):
+    """open() returns before the router has told the new session of shore's subscriptions; the
+    transport holds its first puts until its publishers match, so a connection's first record and
+    its start event are not dropped.  Several connections in a row, each checked.  (In-process the
+    exchange is quick and a put straight after open() mostly arrives anyway; with the router in a
+    loaded process it did not: the fleet test lost seq 1 of its first daemon.)"""
+    import threading
+    from sim.harness import free_tcp_port, wait_for
+    from tests.support.zenoh import open_router
+    port = free_tcp_port()
+    router = open_router(port)
+    got, lock = [], threading.Lock()
+
+    def keep(sample):
+        with lock:
+            got.append(json.loads(bytes(sample.payload)))
+    subs = [router.declare_subscriber("auv/*/depth/telemetry", keep),
+            router.declare_subscriber("auv/*/depth/events", keep)]
+    try:
+        for i in range(5):
+            cfg = DaemonConfig(daemon_config(tmp_path, 14551, name=f"b{i}.toml",
+                                             zenoh={"vehicle": f"auv{i}", "connect": [f"tcp/127.0.0.1:{port}"]}))
+            t = ZenohTransport(cfg, _FakeEndpoint())
+            try:
+                t.start()
+                t.on_event("start", "depth-bridge started", "notice")
+                t.on_tick(TickRecord(0.0, 5.0, 4.5, None, 0, 0, "none", 0.01, 0.0005))
+
+                def mine():
+                    with lock:
+                        return [r for r in got if r["vehicle"] == f"auv{i}"]
+                assert wait_for(lambda: len(mine()) >= 2, 10.0), mine()
+                kinds = sorted(r["kind"] for r in mine())
+                assert kinds == ["event", "telemetry"], kinds
+                assert [r["seq"] for r in mine() if r["kind"] == "telemetry"] == [1]
+            finally:
+                t.close()
+    finally:
+        for s in subs:
+            s.undeclare()
+        router.close()
