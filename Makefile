@@ -9,7 +9,7 @@ STAMP  := $(VENV)/.installed-stamp
 OUT    := out
 BUS    ?= mavlink
 
-.PHONY: demo test bench fuzz scenarios wheel clean
+.PHONY: demo test test-e2e bench fuzz scenarios wheel clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -27,8 +27,13 @@ scenarios: $(STAMP)
 # rest on several workers.
 TEST_WORKERS ?= 3
 test: $(STAMP)
-	$(PY) -m pytest -q -m timing
-	$(PY) -m pytest -q -n $(TEST_WORKERS) -m 'not timing'
+	$(PY) -m pytest -q -m 'timing and not e2e'
+	$(PY) -m pytest -q -n $(TEST_WORKERS) -m 'not timing and not e2e'
+
+# Commission, identify and design end to end through the daemon and the simulated vehicle (about
+# 3 minutes, alone on a quiet machine); not yet reliable enough for make test.
+test-e2e: $(STAMP)
+	$(PY) -m pytest -q -m e2e
 
 bench: $(STAMP)
 	$(PY) -m bench.run --out $(OUT)/bench

@@ -507,17 +507,23 @@ def _grid(data: FlightData):
     The period is the slope of the tick times against their tick numbers (a skipped tick counts
     one more), so that the grid stays on the ticks from the first to the last: neither a skewed
     jitter (which moves the median) nor a skipped tick (which moves the mean) lets it drift.
+    The grid's phase is the ticks' median offset from it, not the first tick's time: a late first
+    tick (a daemon's first tick runs while it is still starting) would put every command of the
+    grid that late.
     """
     t = data.t_s
     dt = float(np.median(np.diff(t)))
+    t0 = float(t[0])
     for _ in range(3):                    # the numbering from the period, the period from the numbering
-        k = np.round((t - t[0]) / dt)
+        k = np.round((t - t0) / dt)
         if k[-1] <= 0:
             break
-        dt = float(np.polyfit(k, t - t[0], 1)[0])
-    n = int(math.floor((t[-1] - t[0]) / dt + 1e-6)) + 1
-    tu = t[0] + dt * np.arange(n)
-    idx = np.clip(np.searchsorted(t, tu + 1e-9 * dt, side="right") - 1, 0, len(t) - 1)
+        dt = float(np.polyfit(k, t - t0, 1)[0])
+        t0 = t0 + float(np.median(t - t0 - dt * k))
+    n = int(math.floor((t[-1] - t0) / dt + 1e-6)) + 1
+    tu = t0 + dt * np.arange(n)
+    # each point takes the commands of its own tick: the last one within half a period after it
+    idx = np.clip(np.searchsorted(t, tu + 0.5 * dt, side="right") - 1, 0, len(t) - 1)
     return tu, dt, data.pwm_cmd[idx], data.ballast_cmd[idx], idx
 
 
@@ -961,6 +967,18 @@ def identify(data: FlightData, template: VehicleParams | None = None, anchor: st
         s2 = 2.0 * r.cost / max(len(y) - len(free), 1)
         return r, free, dict(zip(free, Z95 * _std_errors(r.jac, s2) * np.array([PARAM[k].scale for k in free])))
 
+    # Stage 1 gives the thrust's lag and the sensor's delay together, as one shift (it starts the
+    # delay at all of it); on a slow vehicle the two act alike and a search from there can stop at
+    # no lag.  The shift split evenly is a second start; the start whose fit is better is searched.
+    shift = values["delay_s"] + values["thruster_lag_s"]
+    if "delay_s" in free and "thruster_lag_s" in free and shift > 2 * values["thruster_lag_s"]:
+        base, tried = dict(values), []
+        for lag in (base["thruster_lag_s"], 0.5 * shift):
+            values.update(base, thruster_lag_s=lag, delay_s=shift - lag)
+            tried.append((fit([k for k in free if k != "pump_delay_s"]).cost, lag))
+        values.update(base)
+        lag = min(tried)[1]
+        values["thruster_lag_s"], values["delay_s"] = lag, shift - lag
     r, free, half = solve(free)
     # A flow's depth dependence the log leaves open is left out, and the fit made again: the flow
     # is then the flow at the depth the log used it at.
