@@ -58,7 +58,7 @@ EVENT_KINDS = ("commission_phase", "commission_interrupted", "commission_end")
 
 # Fibonacci LFSR taps per register length, the first of each in the table scipy.signal.max_len_seq
 # uses (scipy/signal/_max_len_seq.py): with a seed of ones this gives the same sequence.  Written
-# here, not imported: the daemon never loads scipy (about 100 MB resident; tests/test_import_cost.py),
+# here, not imported: the daemon never loads scipy (about 100 MB resident; tests/integration/test_import_cost.py),
 # and the generator is ten lines.  tests/bridge/test_commission_plan.py checks it against scipy.
 _TAPS = {3: (2,), 4: (3,), 5: (3,), 6: (5,), 7: (6,), 8: (7, 6, 1), 9: (5,), 10: (7,)}
 PRBS_ORDERS = tuple(_TAPS)
