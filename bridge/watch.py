@@ -27,7 +27,7 @@ import time
 from pathlib import Path
 
 from .common.errors import ConfigError, SessionError
-from .common.zenoh_config import COMMANDS, DEFAULT_ROUTER, session_config, vehicle_of
+from .common.zenoh_config import COMMANDS, DEFAULT_ROUTER, query, session_config, split_replies, vehicle_of
 
 EXIT_REFUSED, EXIT_USAGE, EXIT_SESSION, EXIT_NO_ANSWER = 1, 2, 3, 4
 RING_TELEMETRY, RING_EVENTS, RING_ALIVE = 4096, 1024, 256
@@ -261,32 +261,12 @@ def cmd_watch(args) -> int:
 
 # --- queries: status and commands ----------------------------------------------------------
 def _query(args, key: str, payload: str | None):
-    """(ok replies, error replies) as parsed JSON, each with the replying key."""
+    """(ok replies, error replies) of one query from a session of its own."""
     s = open_session(args)
-    oks, errs = [], []
     try:
-        time.sleep(args.settle)       # let the routes to the vehicle's queryables arrive
-        kw = {"timeout": args.timeout}
-        if payload is not None:
-            kw["payload"] = payload
-        for r in s.get(key, **kw):
-            if r.ok is not None:
-                oks.append(_parse_reply(r.ok.payload.to_string(), str(r.ok.key_expr)))
-            else:
-                errs.append(_parse_reply(r.err.payload.to_string(), None))
+        return split_replies(query(s, key, payload, args.timeout, args.settle))
     finally:
         s.close()
-    return oks, errs
-
-
-def _parse_reply(text: str, key: str | None) -> dict:
-    try:
-        doc = json.loads(text)
-    except ValueError:
-        doc = {"reason": text}
-    if key:
-        doc.setdefault("key", key)
-    return doc if isinstance(doc, dict) else {"reply": doc}
 
 
 def cmd_status(args) -> int:
@@ -437,8 +417,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     def query_opts(p):
         p.add_argument("--timeout", type=_positive, default=3.0, metavar="S", help="wait this long for answers")
-        p.add_argument("--settle", type=float, default=0.3, metavar="S",
-                       help="wait after opening the session before asking (routes to propagate)")
+        p.add_argument("--settle", type=float, default=1.0, metavar="S",
+                       help="wait at most this long for the routes to the vehicle's queryables before asking "
+                            "(a wildcard vehicle waits all of it)")
         p.add_argument("--json", action="store_true", help="print answers as compact JSON lines")
 
     st = sub.add_parser("status", parents=[common], help="ask a vehicle (or '*') for its status")

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import json
 import re
+import time
 from pathlib import Path
 from typing import Any
 
@@ -314,3 +315,59 @@ def parse_command(name: str, payload: bytes | None) -> dict:
     if z != z or z in (float("inf"), float("-inf")):
         raise CommandError("invalid", f"depth_m = {z!r}: not a finite number")
     return {"depth_m": z}
+
+
+# --- a new session's routes -----------------------------------------------------------------
+def wait_matched(entities, timeout_s: float, stop=None) -> bool:
+    """Until every publisher or querier in ``entities`` matches (the router has told this
+    session of a subscriber or queryable on its key), at most timeout_s; True when matched.
+
+    zenoh.open() returns before that exchange is done, and a put or a get in between finds no
+    route.  A querier on a wildcard key never reports a match, so a wildcard query waits the
+    whole bound.  ``stop`` (a threading.Event) ends the wait early."""
+    end = time.monotonic() + timeout_s
+    while True:
+        try:
+            if all(e.matching_status.matching for e in entities):
+                return True
+        except Exception:               # a session closing under us: go on without routes
+            return False
+        left = end - time.monotonic()
+        if left <= 0 or (stop is not None and stop.is_set()):
+            return False
+        if stop is not None:
+            stop.wait(min(0.01, left))
+        else:
+            time.sleep(min(0.01, left))
+
+
+def query(session, key: str, payload: str | None, timeout_s: float, routes_s: float):
+    """One query as shore sends it: the routes to the key's queryables awaited (at most
+    routes_s, see wait_matched), then the replies within timeout_s, as zenoh Reply objects."""
+    q = session.declare_querier(key, timeout=timeout_s)
+    try:
+        wait_matched([q], routes_s)
+        return list(q.get() if payload is None else q.get(payload=payload))
+    finally:
+        q.undeclare()
+
+
+def _parse_reply(text: str, key: str | None) -> dict:
+    try:
+        doc = json.loads(text)
+    except ValueError:
+        doc = {"reason": text}
+    if key:
+        doc.setdefault("key", key)
+    return doc if isinstance(doc, dict) else {"reply": doc}
+
+
+def split_replies(replies) -> tuple[list[dict], list[dict]]:
+    """(ok replies, error replies) as parsed JSON, each ok one with the key that replied."""
+    oks, errs = [], []
+    for r in replies:
+        if r.ok is not None:
+            oks.append(_parse_reply(r.ok.payload.to_string(), str(r.ok.key_expr)))
+        else:
+            errs.append(_parse_reply(r.err.payload.to_string(), None))
+    return oks, errs

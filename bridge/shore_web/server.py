@@ -40,7 +40,7 @@ from aiohttp import WSMsgType, web
 
 from ..common.errors import OptionError
 from ..common.ratelog import RateLimitedLog
-from ..common.zenoh_config import COMMANDS, VEHICLE_NAME, session_config, vehicle_of
+from ..common.zenoh_config import COMMANDS, VEHICLE_NAME, query, session_config, split_replies, vehicle_of
 from .cli import DEFAULT_HTTP, TOKEN_ENV
 from .fleet import Fleet
 
@@ -54,7 +54,7 @@ LOOPBACK_NAMES = ("127.0.0.1", "localhost", "::1")
 AUTH_FAILURES_MAX = 5           # wrong tokens on one WebSocket before it is closed
 COMMANDS_IN_FLIGHT = 4          # Zenoh queries (commands and status) running at once, server-wide
 QUERY_TIMEOUT_S = 3.0
-SETTLE_S = 0.3                  # after opening a command session, for the routes to the vehicle's queryables
+ROUTES_S = 1.0                  # a query waits at most this long for the routes to the vehicle's queryables
 
 
 # --- options ------------------------------------------------------------------------------------
@@ -437,17 +437,6 @@ def _one_line(e: BaseException) -> str:
     return " ".join(str(e).split()) or type(e).__name__
 
 
-def _replies(replies) -> tuple[list[dict], list[dict]]:
-    from ..watch import _parse_reply
-    oks, errs = [], []
-    for r in replies:
-        if r.ok is not None:
-            oks.append(_parse_reply(r.ok.payload.to_string(), str(r.ok.key_expr)))
-        else:
-            errs.append(_parse_reply(r.err.payload.to_string(), None))
-    return oks, errs
-
-
 # --- the live source: depth-watch's Zenoh session ----------------------------------------------
 class ZenohSource:
     mode = "live"
@@ -511,7 +500,7 @@ class ZenohSource:
         self.session = None
 
     def status(self, vehicle: str):
-        return _replies(self.session.get(f"auv/{vehicle}/depth/status", timeout=QUERY_TIMEOUT_S))
+        return split_replies(query(self.session, f"auv/{vehicle}/depth/status", None, QUERY_TIMEOUT_S, ROUTES_S))
 
     def _command_session(self, vehicle: str):
         """The session commands to this vehicle go through, and what it is: the vehicle's own
@@ -528,7 +517,6 @@ class ZenohSource:
                                 user=self.command_user, password=self.command_password if self.command_user else None,
                                 where="depth-watch serve --command-endpoint")
             s = zenoh.open(zc)
-            time.sleep(SETTLE_S)
             with self.lock:
                 self.command_sessions[vehicle] = s
         return s, ep + (f" as {self.command_user}" if self.command_user else "")
@@ -536,7 +524,7 @@ class ZenohSource:
     def command(self, vehicle: str, name: str, payload: str):
         s, via = self._command_session(vehicle)
         try:
-            oks, errs = _replies(s.get(f"auv/{vehicle}/depth/cmd/{name}", payload=payload, timeout=QUERY_TIMEOUT_S))
+            oks, errs = split_replies(query(s, f"auv/{vehicle}/depth/cmd/{name}", payload, QUERY_TIMEOUT_S, ROUTES_S))
         except Exception:
             with self.lock:                        # a broken session: opened afresh next time
                 if self.command_sessions.get(vehicle) is s:

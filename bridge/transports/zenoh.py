@@ -49,7 +49,7 @@ import zenoh
 from ..common.errors import CommandError
 from ..common.ratelog import RateLimitedLog
 from ..common.zenoh_config import (COMMANDS, SCHEMA_VERSION, daemon_session_config, effective_mode, endpoints, keys,
-                                   parse_command)
+                                   parse_command, wait_matched)
 from . import CommandResult, ShoreEndpoint, TickRecord, Transport
 
 log = logging.getLogger("depth-bridge")
@@ -403,27 +403,14 @@ class ZenohTransport(Transport):
         self._token = s.liveliness().declare_token(k["alive"])
         self._session = s
         self.c_pub["session_opens"] += 1
-        self._await_subscribers()
+        # Hold the first puts until the router has told the session of shore's subscriptions:
+        # a put before that is dropped, and with it every connection's first record and start
+        # event.  Records queue meanwhile; with nobody subscribed, publishing goes on at the bound.
+        wait_matched((self._pub_tel, self._pub_ev), MATCH_WAIT_S, self._stopping)
         log.info("zenoh: session %s open (%s; connect %s, listen %s): publishing on auv/%s/...%s",
                  s.zid(), self.mode, endpoints(self.zconf, "connect") or "-", endpoints(self.zconf, "listen") or "-",
                  self.vehicle, ", commands accepted" if self.commands else "")
         return True
-
-    def _await_subscribers(self) -> None:
-        """Hold the first puts of a new session until its router has told it of shore's
-        subscriptions (the publishers match), at most MATCH_WAIT_S: open() returns before that
-        exchange is done, and a put in between is dropped by the session, which would lose the
-        first record and the start event of every connection.  Records queue meanwhile (bounded);
-        with nobody subscribed the wait ends at the bound and publishing goes on."""
-        end = time.monotonic() + MATCH_WAIT_S
-        pubs = (self._pub_tel, self._pub_ev)
-        while time.monotonic() < end and not self._stopping.is_set():
-            try:
-                if all(p.matching_status.matching for p in pubs):
-                    return
-            except Exception:            # a session closing under us: publish as before
-                return
-            self._stopping.wait(0.01)
 
     def _discard_unsent(self) -> None:
         n = 0

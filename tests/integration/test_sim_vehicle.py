@@ -849,7 +849,10 @@ def test_bad_config_exit_2(vehicle, tmp_path):
 
 # --- the Python API, in a thread ----------------------------------------------------------
 
-def test_api_in_thread_lockstep(client):
+def _lockstep_in_thread(client, then):
+    """A lockstep vehicle (5 Hz, at 1 m) run by the Python API in a thread: armed, one full-down
+    override, its first tick's sample awaited; ``then(c, sample)`` runs before the vehicle stops.
+    Returns the vehicle's summary."""
     from sim.vehicle import SimVehicle, VehicleOptions
 
     veh = SimVehicle(VP, SITL, VehicleOptions(endpoint=f"udpin:127.0.0.1:{free_udp_port()}", lockstep_hz=5.0,
@@ -863,38 +866,29 @@ def test_api_in_thread_lockstep(client):
         c.hello()
         c.arm()
         c.override(us_down(100))
-        m = c.wait_for(lambda m: m.get_type() == "SCALED_PRESSURE2" and m.time_boot_ms == 200)
-        assert m is not None and depth_of(m) > 1.0
+        then(c, c.wait_for(lambda m: m.get_type() == "SCALED_PRESSURE2" and m.time_boot_ms == 200))
     finally:
         veh.stop()
         th.join(2.0)
     assert not th.is_alive()
-    assert out[0]["counters"]["command_ticks"] == 1 and out[0]["exit_reason"] == "stopped" and out[0]["armed"]
+    return out[0]
+
+
+def test_api_in_thread_lockstep(client):
+    def check(c, m):
+        assert m is not None and depth_of(m) > 1.0
+    s = _lockstep_in_thread(client, check)
+    assert s["counters"]["command_ticks"] == 1 and s["exit_reason"] == "stopped" and s["armed"]
 
 
 def test_summary_thrust_is_the_output_in_force_at_exit(client):
     """The summary's applied thrust is the output in force when the vehicle stops, though the plant
     has not stepped since it changed: here a disarm after the last lockstep tick (free-running, an
     override timeout fired by a depth reading between two physics steps does the same)."""
-    from sim.vehicle import SimVehicle, VehicleOptions
 
-    veh = SimVehicle(VP, SITL, VehicleOptions(endpoint=f"udpin:127.0.0.1:{free_udp_port()}", lockstep_hz=5.0,
-                                              initial_depth_m=1.0))
-    veh.open()
-    out = []
-    th = threading.Thread(target=lambda: out.append(veh.run()), daemon=True)
-    th.start()
-    try:
-        c = client(veh.local_address[1])
-        c.hello()
-        c.arm()
-        c.override(us_down(100))
-        assert c.wait_for(lambda m: m.get_type() == "SCALED_PRESSURE2" and m.time_boot_ms == 200) is not None
+    def disarm(c, m):
+        assert m is not None
         c.arm(False)
-    finally:
-        veh.stop()
-        th.join(2.0)
-    assert not th.is_alive()
-    s = out[0]
+    s = _lockstep_in_thread(client, disarm)
     assert s["counters"]["command_ticks"] == 1 and not s["armed"]
     assert (s["applied"]["thruster_us"], s["applied"]["pwm_cmd"]) == (1500, 0), s["applied"]
