@@ -110,6 +110,18 @@ def test_a_relative_file_is_read_beside_the_config_then_from_the_shipped_data(tm
     assert resolve_beside(tmp_path / "elsewhere.json5", cfg) == tmp_path / "elsewhere.json5"
 
 
+def test_the_wheel_carries_every_module_of_the_checkout(installed):
+    # A subpackage left out of pyproject's list installs without error and fails at its first
+    # import on the vehicle: every .py file under the three packages must be in the wheel.
+    names = set(zipfile.ZipFile(installed.wheel).namelist())
+    modules = sorted(str(p.relative_to(ROOT)) for top in ("bridge", "controller", "sim")
+                     for p in (ROOT / top).rglob("*.py") if "__pycache__" not in p.parts)
+    assert "controller/parts/preview.py" in modules
+    assert [m for m in modules if m not in names] == []
+    r = installed.run("python", "-c", "import controller.parts, controller.ardusub, controller.composed")
+    assert r.returncode == 0, r.stderr
+
+
 def test_the_wheel_carries_the_shipped_data_as_bridge_shipped_and_no_top_level_config(installed):
     names = zipfile.ZipFile(installed.wheel).namelist()
     data = sorted(n.removeprefix("bridge/shipped/") for n in names
