@@ -12,7 +12,9 @@ scipy.signal.lfilter, the tank's recursion exact per step and held at its
 limits), and ``simulate`` (RK4 per tick, with the surface) for a log that
 comes near it; both vectorised over parameter sets, so a Jacobian is one
 batched run.  Each parameter's 95 % interval comes from the Jacobian at
-the optimum, cov = s^2 (J^T J)^-1 with s^2 the residual variance.
+the optimum: a sandwich covariance that holds for correlated residuals
+(``_std_errors``), plus what the commands' uncertain timing does to the
+prediction (``_timing_sensitivity``).
 
 The fit runs in two stages:
 
@@ -59,6 +61,10 @@ from bridge.common.errors import FlightLogError
 from .plant import VehicleParams
 
 Z95 = 1.959963984540054          # two-sided 95 % of the normal
+# When the thrusters take a command, against the time the log says it was sent: a standard
+# deviation.  ArduSub applies an override at its next 400 Hz loop (MAIN_LOOP_RATE), a wait
+# uniform over 2.5 ms: 2.5 ms / sqrt(12).  A slower autopilot loop or a jittery link is more.
+COMMAND_TIMING_S = 0.0025 / math.sqrt(12.0)
 
 # --- the log ---------------------------------------------------------------------------------
 
@@ -867,19 +873,78 @@ def _structural(data: FlightData, fx: Fixed, db: DeadBand) -> dict[str, str]:
     return why
 
 
-def _std_errors(J: np.ndarray, s2: float) -> np.ndarray:
-    """Standard errors from the Jacobian, cov = s2 (J^T J)^-1 through its SVD; a parameter on a
-    direction the log does not see (a singular value under 1e-9 of the largest) gets inf, where
-    a pseudo-inverse would give it none."""
-    _, S, Vt = np.linalg.svd(J, full_matrices=False)
+def _std_errors(J: np.ndarray, resid: np.ndarray, n_free: int, timing: np.ndarray | None = None) -> np.ndarray:
+    """Standard errors of a least-squares fit that stay honest when its residuals are correlated.
+
+    A depth log's residuals are not white: what the model misses (a command applied a little
+    late, a flow that is not quite first order) leaves an error that persists for seconds, and
+    cov = s^2 (J^T J)^-1, which counts every sample as independent, then states intervals many
+    times too narrow.  The covariance here is the sandwich (J^T J)^-1 S (J^T J)^-1 with S the
+    long-run covariance of the score J_i r_i, estimated with Newey and West's Bartlett weights
+    over a bandwidth chosen by Andrews' (1991) AR(1) rule from the residuals' lag-one
+    correlation; with white residuals it is s^2 (J^T J)^-1 again.  Through the SVD of J: a
+    parameter on a direction the log does not see (a singular value under 1e-9 of the largest)
+    gets inf, where a pseudo-inverse would give it none.
+
+    timing (N, C), if given: how each of C uncertain command times moves each predicted sample
+    per standard deviation of that time (``_timing_sensitivity``); its share, J+ T T^T J+^T, is
+    added to the covariance: an error in the model's input the residual cannot show.
+    """
+    n = len(resid)
+    U, S, Vt = np.linalg.svd(J, full_matrices=False)
     blind = S <= 1e-9 * S[0]
-    var = np.sum((Vt[~blind] / S[~blind, None]) ** 2, axis=0) * s2
+    e = resid - resid.mean()
+    rho = float(np.clip(np.dot(e[1:], e[:-1]) / max(np.dot(e, e), 1e-300), -0.99, 0.99))
+    alpha = 4.0 * rho ** 2 / ((1.0 - rho) ** 2 * (1.0 + rho) ** 2)
+    lags = int(min(n // 4, math.ceil(1.1447 * (alpha * n) ** (1.0 / 3.0))))
+    # the score in the SVD's coordinates: J = U S Vt, so (J^T J)^-1 J^T r = V S^-1 U^T r
+    g = U[:, ~blind] * resid[:, None]
+    long_run = g.T @ g
+    for lag in range(1, lags + 1):
+        c = g[lag:].T @ g[:-lag]
+        long_run += (1.0 - lag / (lags + 1)) * (c + c.T)
+    long_run *= n / max(n - n_free, 1)                       # the degrees of freedom the fit used
+    A = Vt[~blind].T / S[~blind]
+    var = np.einsum("ij,jk,ik->i", A, long_run, A)
+    if timing is not None and timing.size:
+        var = var + np.sum((A @ (U[:, ~blind].T @ timing)) ** 2, axis=1)
     touched = np.any(np.abs(Vt[blind]) > 1e-6, axis=0) if np.any(blind) else np.zeros(J.shape[1], bool)
-    return np.where(touched, math.inf, np.sqrt(var))
+    return np.where(touched, math.inf, np.sqrt(np.maximum(var, 0.0)))
+
+
+def _timing_sensitivity(data: FlightData, values: dict[str, float], fx: Fixed, grid: "_Grid", ok: np.ndarray,
+                        sigma_s: float) -> np.ndarray:
+    """How much each thrust change's uncertain time moves each predicted sample: (N, C), per
+    sigma_s of that time.
+
+    The log has the time each command was sent, not when the thrusters took it: the autopilot
+    applies it at its next loop (ArduSub: 400 Hz), after the link's own jitter.  A change from
+    force F0 to F1 taken d late is, to first order, an extra impulse (F0 - F1) d at the change,
+    and the depth answers with the impulse response of the lagged heave, 1/((lag s + 1) s (M s +
+    beta)); the sample i reads it at its own time (less its age and the sensor's delay).
+    Ballast changes are left out: few, and their water moves the depth over seconds.
+    """
+    if sigma_s <= 0.0:
+        return np.zeros((int(np.sum(ok)), 0))
+    dt = grid.dt
+    F = thrust_n(grid.pwm, fx.dead_band_pct, values["thrust_up_n_per_pct"], values["thrust_down_n_per_pct"])
+    j = np.flatnonzero(np.diff(F) != 0) + 1
+    if len(j) == 0:
+        return np.zeros((int(np.sum(ok)), 0))
+    _, lagged = _heave_terms(values["mass_kg"], max(values["damping_n_s_m"], 1e-6), values["thruster_lag_s"])
+    pulse = np.zeros(len(grid.t) + 1)
+    pulse[0] = 1.0 / dt                           # a unit impulse, spread over the first step
+    h = _modal_zoh(pulse, dt, lagged)              # the depth per N s of impulse, at lags 0, dt, 2 dt, ...
+    lag_grid = dt * np.arange(len(h))
+    tau = (data.t_s - data.sample_age_s - values["delay_s"])[ok]
+    c = (F[j - 1] - F[j]) * sigma_s
+    lags = tau[:, None] - grid.t[j][None, :]
+    return np.interp(lags, lag_grid, h, left=0.0) * c[None, :]
 
 
 def identify(data: FlightData, template: VehicleParams | None = None, anchor: str = "thrust_down_n_per_pct",
-             anchor_value: float | None = None, tank_initial_kg: float = 0.0, max_nfev: int = 100) -> FitResult:
+             anchor_value: float | None = None, tank_initial_kg: float = 0.0, max_nfev: int = 100,
+             command_timing_s: float = COMMAND_TIMING_S) -> FitResult:
     """Fit the model to a log (module docstring): estimates with 95 % intervals, the residual."""
     from scipy.optimize import least_squares
     from scipy.stats import chi2
@@ -964,8 +1029,9 @@ def identify(data: FlightData, template: VehicleParams | None = None, anchor: st
                 values.update(first)
                 free = staged
                 held["pump_delay_s"] = "freeing it does not lower the residual (held off)"
-        s2 = 2.0 * r.cost / max(len(y) - len(free), 1)
-        return r, free, dict(zip(free, Z95 * _std_errors(r.jac, s2) * np.array([PARAM[k].scale for k in free])))
+        timing = None if data.true_depth else _timing_sensitivity(data, values, fx, grid, ok, command_timing_s)
+        se = _std_errors(r.jac, r.fun, len(free), timing)
+        return r, free, dict(zip(free, Z95 * se * np.array([PARAM[k].scale for k in free])))
 
     # Stage 1 gives the thrust's lag and the sensor's delay together, as one shift (it starts the
     # delay at all of it); on a slow vehicle the two act alike and a search from there can stop at
@@ -1212,8 +1278,10 @@ def cmd_identify(args) -> int:
     mapping = TlogMap.from_daemon_config(args.bridge_config) if args.bridge_config else TlogMap()
     try:
         data = read_log(args.log, mapping)
+        if not (math.isfinite(args.command_timing_s) and 0.0 <= args.command_timing_s <= 1.0):
+            raise ValueError(f"--command-timing-s {args.command_timing_s}: must be within 0..1 s")
         res = identify(data, tmpl_vp, anchor=args.anchor, anchor_value=args.anchor_value,
-                       tank_initial_kg=args.initial_tank_kg)
+                       tank_initial_kg=args.initial_tank_kg, command_timing_s=args.command_timing_s)
     except (FlightLogError, ValueError) as e:
         print(f"depth-sim identify: {e}", file=sys.stderr)
         return 2
@@ -1252,5 +1320,9 @@ def add_arguments(ap) -> None:
                          "(default: the down thrust per PWM percent)")
     ap.add_argument("--anchor-value", type=float, help="its value (default: the template's)")
     ap.add_argument("--initial-tank-kg", type=float, default=0.0, help="water in the tank at the log's start")
+    ap.add_argument("--command-timing-s", type=float, default=COMMAND_TIMING_S,
+                    help="standard deviation of when the thrusters take a command against when the log says it "
+                         f"was sent, counted in the intervals (default {COMMAND_TIMING_S * 1000:.2f} ms: ArduSub's "
+                         "400 Hz loop; a simulated vehicle at physics_rate_hz R: 1/(R sqrt 12))")
     ap.add_argument("--bridge-config", help="for a .tlog: the daemon's config (depth source, thruster channel, "
                                             "ballast relays); default the daemon's defaults")

@@ -27,14 +27,14 @@ latency), the depth gives the vehicle's time of each reading received (the clock
 reading's age); their difference, without the offset, is the delay's truth.  The same alignment
 gives the truth of the state at the log's start (z0_m, w0_m_s) and of what the fit calls noise.
 
-The speedup.  The fit puts every command at the time the daemon sent it; the vehicle applies it
-when it arrives, at its next physics step.  At a speedup every wall-clock millisecond of
-scheduling jitter is `speedup` milliseconds of the vehicle's time, and a command applied late is
-an impulse the model does not know of (thrust x lateness / damping of depth, for good), which
-the intervals, stated for exact command times, do not cover.  SPEEDUP = 2 keeps it under the
-sensor's noise on a quiet machine (the test is marked timing: it runs alone); 5 and 10 do not
-(the thrust gains and the mass leave their intervals), nor does 2 on a loaded machine.  The three
-flights fly at once (each pair of processes mostly idle at 2x).
+The command timing.  The fit puts every command at the time the daemon sent it; the vehicle's
+autopilot applies it at its next physics step, as ArduSub does at its next 400 Hz loop (the
+vehicles here run their physics at 400 Hz for that), after the link's latency, and at a speedup
+every wall-clock millisecond of the link is `speedup` milliseconds of the vehicle's.  A command
+applied late is an impulse the model does not know of; identify's intervals count a standard
+deviation of 0.72 ms of it (a 2.5 ms loop), which covers SPEEDUP = 2 on a quiet machine (the
+test is marked timing: it runs alone).  The three flights fly at once (each pair of processes
+mostly idle at 2x).
 """
 from __future__ import annotations
 
@@ -56,14 +56,12 @@ from sim.tuning import compare
 from sim.vehicle_config import load_vehicle
 from tests.support.daemon import wait_exit
 
-# Not in make test (make test-e2e runs it): it fails about half its runs, on command timing the
-# simulated vehicle quantises to its 10 ms physics step (the docstring's "The speedup"); the
-# vehicle applying a command at its arrival within the step is what it waits for.
 pytestmark = [pytest.mark.integration, pytest.mark.timing, pytest.mark.e2e]
 
 ROOT = Path(__file__).resolve().parents[2]
 SPEEDUP = 2.0
 SENSOR = {"noise_m": 0.002, "delay_s": 0.2}
+SITL = {**SENSOR, "physics_rate_hz": 400.0}     # ArduSub's loop rate (SCHED_LOOP_RATE): its motor outputs update at 400 Hz
 START_M = 6.0                     # the default band's middle (2..10 m): the vehicle starts there
 
 # The vehicles: [vehicle] / [tank] / [actuators] keys of the simulator's vehicle file, and the
@@ -248,7 +246,7 @@ def standard_error(e: dict) -> float:
 def vehicle_file(d: Path, name: str) -> Path:
     spec = VEHICLES[name]
     return harness.write_config(d / "vehicle.toml", base=CONFIG_DIR / "vehicle.toml", vehicle=spec["vehicle"],
-                                tank=spec["tank"], actuators=spec["actuators"], sitl=dict(SENSOR))
+                                tank=spec["tank"], actuators=spec["actuators"], sitl=dict(SITL))
 
 
 def bridge_file(d: Path, name: str, port: int) -> Path:

@@ -54,16 +54,19 @@ def excitation(rate_hz=RATE_HZ, seed=3, ballast=True, up=True):
     return seq
 
 
-def fly(vp, noise_m=0.002, delay_s=0.2, seed=1, ballast=True, up=True):
+def fly(vp, noise_m=0.002, delay_s=0.2, seed=1, ballast=True, up=True, late_s=0.0):
     """A flight of the plant: the excitation on top of a proportional depth keeper (as the
     commissioning manoeuvre's hold keeps the vehicle in its band), quantised to PWM steps of 10,
-    the sensor delay_s late with white noise.  Returns (t, measured depth, pwm, ballast, true depth)."""
+    the sensor delay_s late with white noise; each tick's commands taken U(0, late_s) after the
+    tick, as an autopilot takes them at its next loop.  Returns (t, measured depth, pwm,
+    ballast, true depth)."""
     plant = HeavePlant(vp, PlantState(depth_m=Z0_M))
     rng = np.random.default_rng(seed)
     lag = int(round(delay_s * RATE_HZ))
     hist = [Z0_M] * (lag + 1)
     kp = 40.0 * vp.thrust_down_gain_n_per_pct / 0.6       # PWM % per m
     t, zm, pw, bl, zt = [], [], [], [], []
+    prev = (0, 0)
     for i, (exc, bal) in enumerate(excitation(ballast=ballast, up=up)):
         z = plant.state.depth_m
         hist.append(z)
@@ -77,7 +80,11 @@ def fly(vp, noise_m=0.002, delay_s=0.2, seed=1, ballast=True, up=True):
         pw.append(p)
         bl.append(bal)
         zt.append(z)
-        plant.advance(1.0 / RATE_HZ, bal, p)
+        wait = rng.uniform(0.0, late_s) if late_s else 0.0
+        if wait:
+            plant.advance(wait, prev[1], prev[0])
+        plant.advance(1.0 / RATE_HZ - wait, bal, p)
+        prev = (p, bal)
     return np.array(t), np.array(zm), np.array(pw), np.array(bl), np.array(zt)
 
 
@@ -128,6 +135,20 @@ def test_the_model_follows_the_sensor_delay():
 
 # --- the fit ---------------------------------------------------------------------------------------
 
+def zscores(vp, res, skip=("thruster_dead_band_pct",)):
+    """(name, (estimate - truth) / its stated standard error) for every fitted value."""
+    out = []
+    for k, e in res.estimates.items():
+        if e.status != "fitted" or k in skip:
+            continue
+        se = (e.hi - e.lo) / (2 * 1.959963984540054)
+        if e.lo <= 0.0 and e.value - se * 1.96 < 0.0:       # an interval cut at a bound of 0
+            se = (e.hi - e.value) / 1.96
+        assert se > 0.0, k
+        out.append((k, (e.value - truth(vp, k, e)) / se))
+    return out
+
+
 @pytest.mark.parametrize("name", list(VEHICLES))
 def test_fit_recovers_a_known_vehicle_within_its_intervals(name):
     """Noisy (2 mm), delayed (0.2 s) depth from imperfect actuators: every identified value is
@@ -137,19 +158,10 @@ def test_fit_recovers_a_known_vehicle_within_its_intervals(name):
     vp = VEHICLES[name]
     t, z, p, b, _ = fly(vp)
     res = identify(data_of(t, z, p, b), VehicleParams(), anchor_value=vp.thrust_down_gain_n_per_pct)
-    inside, checked = 0, []
-    for k, e in res.estimates.items():
-        if e.status != "fitted" or k == "thruster_dead_band_pct":
-            continue
-        true = truth(vp, k, e)
-        se = (e.hi - e.lo) / (2 * 1.959963984540054)
-        if e.lo <= 0.0 and e.value - se * 1.96 < 0.0:       # an interval cut at a bound of 0
-            se = (e.hi - e.value) / 1.96
-        assert se > 0.0, k
-        zscore = (e.value - true) / se
-        checked.append((k, zscore))
-        assert abs(zscore) < 3.29, (k, e.value, true, e.lo, e.hi)
-        inside += e.lo <= true <= e.hi
+    checked = zscores(vp, res)
+    for k, zscore in checked:
+        assert abs(zscore) < 3.29, (k, res.estimates[k], truth(vp, k, res.estimates[k]))
+    inside = sum(res.estimates[k].lo <= truth(vp, k, res.estimates[k]) <= res.estimates[k].hi for k, _ in checked)
     assert len(checked) >= 9, checked
     assert inside >= 0.8 * len(checked), checked
     db = res.estimates["thruster_dead_band_pct"]
@@ -160,6 +172,23 @@ def test_fit_recovers_a_known_vehicle_within_its_intervals(name):
     assert res.estimates["thrust_up_n_per_pct"].value == pytest.approx(vp.thrust_up_gain_n_per_pct, rel=0.02)
     assert res.estimates["delay_s"].value == pytest.approx(0.2, abs=0.03)
     assert res.residual_rms_m == pytest.approx(0.002, rel=0.1)
+
+
+@pytest.mark.parametrize("name", list(VEHICLES))
+def test_the_intervals_hold_when_the_autopilot_takes_commands_up_to_a_loop_late(name):
+    """Commands taken U(0, 2.5 ms) after they were sent (ArduSub's 400 Hz loop): the intervals,
+    which count that uncertainty by default, still hold the truth; counted as exact, they do not.
+    (noise_m is left out: it is the residual's spread, a bound that model error adds to.)"""
+    vp = VEHICLES[name]
+    t, z, p, b, _ = fly(vp, late_s=0.0025)
+    data = data_of(t, z, p, b)
+    skip = ("thruster_dead_band_pct", "noise_m")
+    res = identify(data, VehicleParams(), anchor_value=vp.thrust_down_gain_n_per_pct)
+    checked = zscores(vp, res, skip)
+    assert len(checked) >= 9 and all(abs(zs) < 3.29 for _, zs in checked), checked
+    exact = zscores(vp, identify(data, VehicleParams(), anchor_value=vp.thrust_down_gain_n_per_pct,
+                                 command_timing_s=0.0), skip)
+    assert max(abs(zs) for _, zs in exact) > 3.29, exact
 
 
 def test_what_the_log_does_not_excite_is_reported_not_made_up():
