@@ -125,7 +125,13 @@ def cmd_check(args) -> int:
     cfg = checked_config(args)
     if cfg.can_map is not None:                 # the CAN bus: opened (handshake included) and closed again
         from .common.can_bus import bus_config, open_bus
-        open_bus(bus_config(cfg["can"]), cfg["can"]["open_timeout_s"]).shutdown()
+        from .common.errors import CanBusError
+        from .daemon_config import named_can_error
+        try:
+            bus = open_bus(bus_config(cfg["can"]), cfg["can"]["open_timeout_s"])
+        except CanBusError as e:                # as the run says it (transports/can.py)
+            raise named_can_error(str(cfg.path), cfg["can"], e) from None
+        bus.shutdown()
     print(f"{args.config}: ok ({cfg.controller.allocation}, {cfg.controller.rate_hz:g} Hz, "
           f"depth from {cfg['depth']['source']}, setpoint {cfg['setpoint']['source']})")
     return 0

@@ -873,6 +873,19 @@ class Daemon:
                 log.error("%s: close failed: %r", t.name, e)
         self._instance.release()
 
+    def _write_stats(self, stats: dict) -> None:
+        """--stats at exit.  A disk that is full (or a path that broke since the start) is said
+        and not raised: the run is over, neutral was sent, and its stats are in the log line above;
+        an error here would turn a clean stop into a traceback and exit 1 (a crash to systemd)."""
+        import json
+        text = json.dumps(stats | {"stop_reason": self.stop_reason, "period_s": self.period_s}, indent=1)
+        try:
+            with open(self.stats_path, "w") as f:
+                f.write(text)
+        except OSError as e:
+            log.error("--stats %s: not written: %s (the stats are in the line above)", self.stats_path,
+                      e.strerror or e)
+
     def _safe_stop(self) -> None:
         """Neutral thrusters and stopped ballast, sent more than once (UDP), on every exit path."""
         if self._sd is not None:
@@ -901,8 +914,6 @@ class Daemon:
         stats = self.stats()
         log.info("stopped (%s): %s", self.stop_reason or "exit", stats)
         if self.stats_path:
-            import json
-            with open(self.stats_path, "w") as f:
-                json.dump(stats | {"stop_reason": self.stop_reason, "period_s": self.period_s}, f, indent=1)
+            self._write_stats(stats)
         if self._sd is not None:
             self._sd.close()

@@ -415,7 +415,7 @@ def dir_problem(value: str) -> str | None:
     in it, so it must be a directory that is writable, or one that can be made
     in the nearest directory above it that exists.
     """
-    d = Path(value)
+    d = Path(os.path.realpath(value))    # through symlinks, as FlightLog makes it (a dangling one: its target)
     try:
         q, st = _nearest_existing(d)
     except OSError as e:
@@ -435,9 +435,12 @@ def dir_problem(value: str) -> str | None:
 def file_problem(value: str) -> str | None:
     """Why a file the daemon opens for writing at `value` (the trace, the stats) cannot be, or None.
 
-    open(..., "w") makes the file but not its directory, so the directory must exist.
+    open(..., "w") makes the file but not its directory, so the directory must exist.  A symlink
+    is the file it names (open follows it, and makes a dangling one's target).  A FIFO or a socket
+    is refused: opening a FIFO blocks until a reader comes (the run would hang at its start, or at
+    its exit for --stats), and a socket cannot be opened at all.
     """
-    f = Path(value)
+    f = Path(os.path.realpath(value))
     try:
         q, st = _nearest_existing(f)
     except OSError as e:
@@ -445,6 +448,8 @@ def file_problem(value: str) -> str | None:
     if q == f:
         if stat.S_ISDIR(st.st_mode):
             return "it is a directory"
+        if stat.S_ISFIFO(st.st_mode) or stat.S_ISSOCK(st.st_mode):
+            return f"it is a {file_kind(st.st_mode)}, not a file (opening it would wait for a reader or fail)"
         if not os.access(f, os.W_OK):
             return "it is not writable (permission denied)"
         return None
@@ -454,6 +459,33 @@ def file_problem(value: str) -> str | None:
         return f"the directory {f.parent} does not exist"
     why = _probe_write(q)
     return None if why is None else f"files cannot be written in the directory {q} ({why})"
+
+
+def _same_file(a, b) -> bool:
+    """Whether paths a and b name one regular file (through symlinks and hard links); a device
+    (--trace /dev/null --stats /dev/null) is no file to overwrite."""
+    try:
+        if not stat.S_ISREG(os.stat(a).st_mode):
+            return False
+        return os.path.samefile(a, b)
+    except OSError:                      # one of them does not exist (yet): compare the names
+        return os.path.realpath(a) == os.path.realpath(b)
+
+
+def _inputs(cfg: DaemonConfig) -> list[tuple[str, Path]]:
+    """The files a run reads beside its config: (what, path)."""
+    r, out = cfg.raw, []
+    if cfg.profile is not None:
+        out.append(("[setpoint] profile_file", cfg.profile_path))
+    if r["mavlink"]["signing_key_file"]:
+        out.append(("[mavlink] signing_key_file", Path(r["mavlink"]["signing_key_file"])))
+    if cfg.can_map is not None and r["can"]["dbc_file"]:
+        from .common.dbc import resolve_dbc
+        out.append(("[can] dbc_file", resolve_dbc(r["can"]["dbc_file"], cfg.path)))
+    if r["zenoh"]["enabled"] and r["zenoh"]["config_file"]:
+        from .common.config import resolve_beside
+        out.append(("[zenoh] config_file", Path(resolve_beside(r["zenoh"]["config_file"], cfg.path))))
+    return out
 
 
 def check_run(cfg: DaemonConfig, *, lockstep: bool = False, log_dir: str | None = None,
@@ -488,6 +520,17 @@ def check_run(cfg: DaemonConfig, *, lockstep: bool = False, log_dir: str | None 
             if why:
                 raise OptionError(f"{option} {value!r}: {why}; allowed: a writable file in a directory that "
                                   f"exists")
+    # The trace and the stats are opened with "w": one that is a file the run reads (a slip of
+    # the shell: --trace bridge.toml) would be replaced, and two of them would overwrite each other.
+    taken = [(f"the config file {src}", cfg.path)] + [(f"the {what} of {src}", path) for what, path in _inputs(cfg)]
+    for option, value in (("--trace", trace_path), ("--stats", stats_path)):
+        if not value:
+            continue
+        for what, path in taken:
+            if _same_file(value, path):
+                raise OptionError(f"{option} {value!r}: that is {what}, which the run would overwrite; "
+                                  f"allowed: a file of its own")
+        taken.append((f"the {option} file", value))
     m = cfg["mavlink"]
     if not m["endpoint"]:
         return                           # no MAVLink node: no key is read and no MAVLink socket opened
@@ -504,9 +547,23 @@ def check_run(cfg: DaemonConfig, *, lockstep: bool = False, log_dir: str | None 
         try:
             check_endpoint(value)        # resolves the host; probes a udpin port (bound and closed again)
         except EndpointError as e:
-            why = str(e)
-            for lead in (f"endpoint {value!r}: ", f"endpoint {value!r} "):
-                if why.startswith(lead):
-                    why = why[len(lead):]
-                    break
-            raise EndpointError(f"{src}: [mavlink] {key} = {value!r}: {why}") from None
+            raise named_endpoint_error(src, key, value, e) from None
+
+
+def named_can_error(src: str, c: dict, e: Exception) -> Exception:
+    """A CAN bus that cannot be opened, as the config's: "<file>: [can] <keys>: why"."""
+    keys = (f"host = {c['host']!r}, port = {c['port']}" if c["interface"] == "socketcand" else
+            f"interface = {c['interface']!r}, channel = {c['channel']!r}")
+    return type(e)(f"{src}: [can] {keys}: {e}")
+
+
+def named_endpoint_error(src: str, key: str, value: str, e: EndpointError) -> EndpointError:
+    """e ("endpoint '...': why") as the config's: "<file>: [mavlink] <key> = '<value>': why".
+    check_run's refusals and the run's own (a serial device or TCP peer that cannot be opened)
+    read alike."""
+    why = str(e)
+    for lead in (f"endpoint {value!r}: ", f"endpoint {value!r} "):
+        if why.startswith(lead):
+            why = why[len(lead):]
+            break
+    return type(e)(f"{src}: [mavlink] {key} = {value!r}: {why}")

@@ -34,6 +34,7 @@ import errno
 import json
 import logging
 import math
+import os
 import struct
 import time
 from collections import deque
@@ -88,7 +89,9 @@ class FlightLog(QueuedLog):
     def __init__(self, directory: str | Path, max_bytes: int = 50_000_000, flush_s: float = 0.5,
                  fsync_s: float = 5.0):
         self.dir = Path(directory)
-        self.dir.mkdir(parents=True, exist_ok=True)
+        # Made through symlinks (a dangling one: its target, as daemon_config.dir_problem checks):
+        # Path.mkdir would find the link itself in the way.
+        Path(os.path.realpath(self.dir)).mkdir(parents=True, exist_ok=True)
         self.stem = time.strftime("flight-%Y%m%d-%H%M%S", time.gmtime())
         self._claimed = False
         self.max_bytes = max_bytes

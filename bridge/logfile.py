@@ -223,6 +223,16 @@ class LogStream:
                 self._dirty = False
             except OSError as e:
                 log.warning("%s: the last record is cut (%s)", self.name, describe(e))
+        if self.f is not None and self.size == 0 and self.opener is not None and self.paths:
+            # Opened and never written (the flight log's first file, claimed on a disk that was
+            # full from then to the end): no empty file is left.
+            path = self.paths.pop()
+            self._close_file()
+            try:
+                path.unlink()
+            except OSError as e:
+                log.warning("%s: could not remove the empty %s: %s", self.name, path.name, describe(e))
+            return
         self._close_file()
 
 

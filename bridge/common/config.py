@@ -240,6 +240,10 @@ def read_regular_file(path: str | Path, what: str, max_bytes: int = MAX_CONFIG_B
 def load_toml(path: str | Path) -> dict:
     p = Path(path)
     data = read_regular_file(p, "config file")
+    if data.startswith(b"\xef\xbb\xbf"):
+        # Some editors save one; tomllib then says only "Invalid statement (at line 1, column 1)".
+        raise ConfigError(f"{p}: not valid TOML: the file starts with a byte-order mark (EF BB BF); "
+                          f"allowed: UTF-8 without a BOM (save it again as plain UTF-8)")
     try:
         return tomllib.loads(data.decode("utf-8"))
     except tomllib.TOMLDecodeError as e:

@@ -164,8 +164,19 @@ def check_endpoint(endpoint: str) -> None:
                 raise EndpointError(f"endpoint {endpoint!r}: cannot bind ({e.strerror})") from None
             finally:
                 probe.close()
-    elif endpoint.startswith(("tcp:", "tcpin:")) or endpoint.startswith("/dev/"):
+    elif endpoint.startswith(("tcp:", "tcpin:")):
         return
+    elif endpoint.startswith("/dev/"):
+        # The device, as `check` can see it without opening it (opening a serial port can reset
+        # the board behind it): one that is missing or not a device would stop the run at start.
+        import stat
+        device = endpoint.partition(",")[0]
+        try:
+            st = os.stat(device)
+        except OSError as e:
+            raise EndpointError(f"endpoint {endpoint!r}: {device}: {e.strerror or e}") from None
+        if not stat.S_ISCHR(st.st_mode):
+            raise EndpointError(f"endpoint {endpoint!r}: {device} is not a serial device (a character device)")
     else:
         raise EndpointError(f"endpoint {endpoint!r} is malformed: expected udpin:HOST:PORT, "
                             f"udpout:HOST:PORT, tcp:HOST:PORT or a serial device /dev/...,BAUD")

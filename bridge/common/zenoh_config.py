@@ -178,6 +178,25 @@ def daemon_session_config(raw: dict, src: Path):
         multicast_scouting=z["multicast_scouting"], gossip=z["gossip"], where=f"{src}: [zenoh]")
 
 
+_IP_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
+
+
+def _port_problem(ep: str, which: str) -> str | None:
+    """What is wrong with the port of an IP endpoint (proto/host:port[?config][#metadata]), or None.
+    A listen endpoint may name port 0 (any free port); a connect endpoint may not."""
+    proto, _, rest = ep.partition("/")
+    if proto not in _IP_PROTOCOLS:
+        return None
+    addr = rest.split("?", 1)[0].split("#", 1)[0]
+    host, colon, port = addr.rpartition(":")
+    lo = 0 if which == "listen" else 1
+    if not colon or not host:
+        return f"expected {proto}/HOST:PORT"
+    if not (port.isascii() and port.isdigit() and len(port) <= 5 and lo <= int(port) <= 65535):
+        return f"port {port!r} is outside [{lo}, 65535]"
+    return None
+
+
 def check_daemon_zenoh(raw: dict, src: Path) -> None:
     """Checks on [zenoh] beyond the schema's; raises ConfigError naming the file and key."""
     z = raw["zenoh"]
@@ -190,6 +209,10 @@ def check_daemon_zenoh(raw: dict, src: Path) -> None:
             if "/" not in ep:
                 raise ConfigError(f"{where} {which} = {z[which]!r}: {ep!r} is not a Zenoh endpoint "
                                   f"such as tcp/127.0.0.1:7447")
+            why = _port_problem(ep, which)
+            if why:
+                # Zenoh itself only retries such an endpoint for ever ("no session yet").
+                raise ConfigError(f"{where} {which} = {z[which]!r}: {ep!r}: {why}")
     sp = raw["setpoint"]["source"]
     if z["commands"] and sp != "zenoh":
         raise ConfigError(f"{where} commands = true needs [setpoint] source = \"zenoh\" (it is {sp!r})")

@@ -34,7 +34,7 @@ from typing import Callable
 from ..common.can_bus import CanLink, bus_config, describe_bus
 from ..common.counters import Counters
 from ..common.dbc import FAILSAFE_CODES, STATE_CODES, CanMap, Encoder, RxChecker, clamp_to_signal
-from ..common.errors import BadFrame
+from ..common.errors import BadFrame, CanBusError
 from ..common.ratelog import RateLimitedLog
 from ..depth import DepthValidator
 from . import ActuatorSink, TickRecord, Transport
@@ -91,7 +91,11 @@ class CanTransport(Transport, ActuatorSink):
         self.link = CanLink(bus_config(c), stamp=stamp, name="can", rx_maxlen=c["rx_queue"],
                             open_timeout_s=c["open_timeout_s"], reconnect_min_s=c["reconnect_min_s"],
                             reconnect_max_s=c["reconnect_max_s"], logger=log)
-        self.link.open(wait_s=c["open_timeout_s"])        # CanBusError (exit 3) if it cannot
+        try:
+            self.link.open(wait_s=c["open_timeout_s"])    # CanBusError (exit 3) if it cannot
+        except CanBusError as e:
+            from ..daemon_config import named_can_error
+            raise named_can_error(str(getattr(cfg, "path", "the config")), c, e) from None
         roles = [r for r, on in (("depth", self.depth_on), ("commands", self.sink_on)) if on]
         log.info("CAN: %s, %s from %s (%s)", describe_bus(self.link.kw), " and ".join(roles),
                  self.map.dbc_path.name, ", ".join(s.describe() for s in self.map.frames.values()))

@@ -23,7 +23,7 @@ from collections import deque
 
 from ..common.ardusub import PARAM_BARO_PRIMARY, gnd_press_param, mode_number
 from ..common.counters import Counters
-from ..common.errors import ConfigError, SigningKeyError
+from ..common.errors import ConfigError, EndpointError, SigningKeyError
 from ..common.mavlink_codec import (RC_IGNORE, FastDecoder, ballast_to_relays, ballast_to_servo_us, connect,
                                     decode_datagram, frame_msgid, is_datagram, link_fd, load_signing_key,
                                     looks_like_mavlink, mavlink, msg_ids, override_channels, pressure_to_depth_m,
@@ -61,6 +61,15 @@ STATUSTEXT_EVENTS = frozenset({"failsafe_entered", "failsafe_cleared", "stop", "
 class MavlinkNode(Transport, ActuatorSink):
     name = "mavlink"
 
+    def _connect(self, cfg, key: str, endpoint: str):
+        """connect(), its refusal naming the config's file and key (a serial device or a TCP peer
+        that cannot be opened is found only here: check_run does not open them)."""
+        try:
+            return connect(endpoint, self.sysid, self.compid)
+        except EndpointError as e:
+            from ..daemon_config import named_endpoint_error
+            raise named_endpoint_error(str(getattr(cfg, "path", "the config")), key, endpoint, e) from None
+
     @classmethod
     def build(cls, cfg, daemon) -> "MavlinkNode":
         return cls(cfg, daemon.validator, daemon.clock.now, lockstep=daemon.lockstep,
@@ -82,10 +91,16 @@ class MavlinkNode(Transport, ActuatorSink):
         self.stamp = stamp                      # daemon clock for arrival times
         self.heartbeat_stamp = heartbeat_stamp or stamp
         self.lockstep = lockstep
-        self.ap = connect(m["endpoint"], self.sysid, self.compid)
-        self.links = [self.ap]
-        if m["gcs_endpoint"]:
-            self.links.append(connect(m["gcs_endpoint"], self.sysid, self.compid))
+        self.links = []
+        try:
+            for key in ("endpoint", "gcs_endpoint"):
+                if m[key]:
+                    self.links.append(self._connect(cfg, key, m[key]))
+        except BaseException:
+            for c in self.links:
+                c.close()
+            raise
+        self.ap = self.links[0]
         # UDP links talk to and hear one peer each (the autopilot; the ground station).
         self.peers = {}
         for c, peer, places in zip(self.links, (m["peer"], m["gcs_peer"]), (1, GCS_PEERS_MAX)):

@@ -134,10 +134,46 @@ def _gcs_port_out_of_range(tmp):
             ["[mavlink] gcs_endpoint = 'udpin:127.0.0.1:99999'", "port 99999 is outside [1, 65535]"])
 
 
+def _trace_is_a_fifo(tmp):
+    """open(FIFO, "w") blocks until a reader comes: the run hung at its start (and --stats at its exit)."""
+    f = tmp / "trace.fifo"
+    os.mkfifo(f)
+    return {}, ["--trace", str(f)], ["bad option:", f"--trace {str(f)!r}", "it is a FIFO (named pipe)"]
+
+
+def _stats_is_a_fifo(tmp):
+    f = tmp / "stats.fifo"
+    os.mkfifo(f)
+    return {}, ["--stats", str(f)], ["bad option:", f"--stats {str(f)!r}", "it is a FIFO (named pipe)"]
+
+
+def _trace_through_a_dangling_symlink(tmp):
+    """A symlink to a file in a directory that does not exist: check followed it only as far as
+    the link (which exists), the run's open followed it to the end (FileNotFoundError, exit 1)."""
+    link = tmp / "trace.csv"
+    link.symlink_to(tmp / "gone" / "trace.csv")
+    return {}, ["--trace", str(link)], ["bad option:", f"--trace {str(link)!r}",
+                                        f"the directory {tmp / 'gone'} does not exist"]
+
+
+def _trace_and_stats_one_file(tmp):
+    f = str(tmp / "out.txt")
+    return {}, ["--trace", f, "--stats", f], ["bad option:", f"--stats {f!r}", "that is the --trace file"]
+
+
+def _zenoh_connect_port_out_of_range(tmp):
+    """Zenoh took it and retried it for ever ("no session yet"): a run that never reached shore."""
+    return ({"zenoh": {"enabled": True, "connect": ["tcp/127.0.0.1:99999"]}}, [],
+            ["[zenoh] connect = ['tcp/127.0.0.1:99999']", "port '99999' is outside [1, 65535]"])
+
+
 CASES = [_log_dir_is_a_file, _log_dir_under_a_file, _log_dir_in_proc, _log_dir_option_under_a_file,
          _trace_in_a_missing_directory, _stats_in_a_missing_directory, _profile_file_missing,
-         _profile_file_not_regular, _setpoint_deeper_than_the_failsafe, _gcs_port_out_of_range]
-OPTION_CASES = {_trace_in_a_missing_directory, _stats_in_a_missing_directory}
+         _profile_file_not_regular, _setpoint_deeper_than_the_failsafe, _gcs_port_out_of_range,
+         _trace_is_a_fifo, _stats_is_a_fifo, _trace_through_a_dangling_symlink, _trace_and_stats_one_file,
+         _zenoh_connect_port_out_of_range]
+OPTION_CASES = {_trace_in_a_missing_directory, _stats_in_a_missing_directory, _trace_is_a_fifo, _stats_is_a_fifo,
+                _trace_through_a_dangling_symlink, _trace_and_stats_one_file}
 
 
 @pytest.mark.integration
@@ -204,7 +240,13 @@ def _only_comments(tmp):
     return p, ["holds no sections or keys (only comments and blank lines)"]
 
 
-FILE_CASES = [_fifo, _dev_zero, _too_big, _empty, _only_comments]
+def _byte_order_mark(tmp):
+    p = write(tmp, "bom.toml")
+    p.write_bytes(b"\xef\xbb\xbf" + p.read_bytes())        # as some editors save it
+    return p, ["starts with a byte-order mark (EF BB BF)", "UTF-8 without a BOM"]
+
+
+FILE_CASES = [_fifo, _dev_zero, _too_big, _empty, _only_comments, _byte_order_mark]
 
 
 @pytest.mark.integration
@@ -257,3 +299,63 @@ def test_a_log_directory_to_be_made_passes_check_which_makes_nothing_and_run_mak
     r = cli("run", "--config", str(cfg), "--trace", str(trace), "--duration", "0.5", cwd=tmp_path)
     assert r.returncode == 0, r.stderr[-2000:]
     assert list(logdir.glob("flight-*.jsonl")) and trace.read_text().startswith("t_s,")
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("option", ["--trace", "--stats"])
+def test_a_trace_or_stats_that_is_the_config_is_refused_and_the_config_kept(tmp_path, option):
+    """`--trace bridge.toml` (a slip of the shell) passed check, and the run replaced the config
+    with its CSV."""
+    cfg = write(tmp_path)
+    before = cfg.read_bytes()
+    c, r = check_and_run(cfg, option, str(cfg), cwd=tmp_path)
+    words = ["bad option:", f"{option} {str(cfg)!r}", f"that is the config file {cfg}, which the run would overwrite"]
+    assert assert_refused(c, words) == assert_refused(r, words)
+    assert cfg.read_bytes() == before
+
+
+@pytest.mark.integration
+def test_a_missing_serial_device_is_refused_alike_naming_file_and_key(tmp_path):
+    """check passed it (no look at the device), the run exited 3 with neither file nor key."""
+    dev = "/dev/ttyDEPTHBRIDGE-NONE"
+    cfg = write(tmp_path, mavlink={"endpoint": f"{dev},57600"})
+    c, r = check_and_run(cfg, cwd=tmp_path)
+    words = [f"{cfg}: [mavlink] endpoint = '{dev},57600'", f"{dev}: No such file or directory"]
+    assert assert_refused(c, words, code=3) == assert_refused(r, words, code=3)
+
+
+@pytest.mark.integration
+def test_a_tcp_peer_that_refuses_is_named_with_file_and_key(tmp_path):
+    """check does not connect (the peer's state, not the file's); the run's refusal names the key."""
+    port = harness.free_tcp_port()
+    cfg = write(tmp_path, mavlink={"endpoint": f"tcp:127.0.0.1:{port}"})
+    r = cli("run", "--config", str(cfg), "--duration", "1", cwd=tmp_path)
+    r.stdout = ""                  # pymavlink's own retries print "Connection refused sleeping" there
+    assert_refused(r, [f"{cfg}: [mavlink] endpoint = 'tcp:127.0.0.1:{port}'", "Connection refused"], code=3)
+
+
+@pytest.mark.integration
+def test_an_unreachable_can_hub_is_named_with_file_and_keys(tmp_path):
+    from bridge.common.config import CONFIG_DIR
+    port = harness.free_tcp_port()                      # nothing listens: refused
+    cfg = harness.write_config(tmp_path / "can.toml", base=CONFIG_DIR / "bridge-can.toml",
+                               can={"port": port, "open_timeout_s": 0.2})
+    c, r = check_and_run(cfg, cwd=tmp_path)
+    words = [f"{cfg}: [can] host = '127.0.0.1', port = {port}: socketcand hub 127.0.0.1:{port} is unreachable"]
+    assert_refused(c, words, code=3)
+    assert_refused(r, words, code=3)
+
+
+@pytest.mark.integration
+def test_a_log_directory_through_a_dangling_symlink_passes_and_run_makes_its_target(tmp_path):
+    """check passed it (it looked at the link's parent), the run's mkdir -p found the link in the
+    way: FileExistsError, exit 1.  Both now follow the link: its target is made."""
+    link = tmp_path / "flights"
+    target = tmp_path / "store" / "flights"
+    link.symlink_to(target)
+    cfg = write(tmp_path, log={"dir": str(link)})
+    c = cli("check", "--config", str(cfg), cwd=tmp_path)
+    assert c.returncode == 0 and f"{cfg}: ok" in c.stdout, c.stderr
+    r = cli("run", "--config", str(cfg), "--duration", "0.5", cwd=tmp_path)
+    assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr[-2000:]
+    assert list(target.glob("flight-*.jsonl"))

@@ -23,6 +23,7 @@ import json
 import os
 import re
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -249,6 +250,23 @@ def test_injected_open_failure_at_start_then_both_files_appear(tmp_path, disk):
     recs, frames = check_flight_files(tmp_path, 100_000)
     check_accounting(fl, f.n, recs, frames)
     assert fl.counters()["lost_records"] > 0 and fl.counters()["lost_frames"] > 0
+
+
+def test_a_disk_full_from_start_to_end_leaves_no_empty_file(tmp_path, disk):
+    """The .jsonl that claims the run's name is created before its first write: on a disk that
+    takes nothing from the start to the close, it was left behind empty."""
+    disk.room = 0
+    fl = FlightLog(tmp_path, max_bytes=100_000, flush_s=0.02)
+    f = Feeder(fl)
+    fl.start()
+    try:
+        f.until(lambda: FAILED in f.kinds())
+        f.feed(10)
+    finally:
+        fl.close()
+    c = fl.counters()
+    assert c["records"] == 0 and c["lost_records"] == f.n and c["lost_frames"] == f.n, c
+    assert list(tmp_path.iterdir()) == [] and c["files"] == []
 
 
 def test_a_frame_backlog_does_not_starve_the_records(tmp_path, disk):
@@ -567,3 +585,17 @@ def _stamps(logdir: Path) -> list[bytes]:
             j = i + 8
             i = j + 10 + data[j + 1] + 2 + (13 if data[j + 2] & 0x01 else 0)
     return out
+
+
+@pytest.mark.integration
+def test_stats_on_a_full_disk_at_exit_are_reported_not_a_crash(tmp_path):
+    """--stats is written after the loop, on the exit path: ENOSPC there was a traceback and
+    exit 1 (a crash to systemd) after a clean stop.  /dev/full: every write is ENOSPC."""
+    if not os.path.exists("/dev/full"):
+        pytest.skip("no /dev/full")
+    cfg = bridge_cfg(tmp_path, harness.free_udp_port())
+    r = subprocess.run([sys.executable, "-m", "bridge.cli", "run", "--config", str(cfg), "--duration", "0.5",
+                        "--stats", "/dev/full"], capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "Traceback" not in r.stderr, r.stderr[-3000:]
+    assert "--stats /dev/full: not written: No space left on device" in r.stderr, r.stderr[-3000:]
