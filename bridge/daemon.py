@@ -254,9 +254,16 @@ class Daemon:
                 raise ValueError("SP_MIN above SP_MAX")
             if sp["max_m"] > self.cfg["failsafe"]["max_depth_m"]:
                 raise ValueError("SP_MAX deeper than FS_MAX_DEPTH")
+            if not sp["min_m"] <= sp["depth_m"] <= sp["max_m"]:
+                raise ValueError("SP_DEPTH outside SP_MIN..SP_MAX")
+            lo, hi = self.setpoint.planned_range()
+            if self.setpoint.source in ("fixed", "mavlink"):
+                lo = hi = sp["depth_m"]
+            if lo < sp["min_m"] or hi > sp["max_m"]:
+                raise ValueError(f"the setpoint planned ({lo:g}..{hi:g} m) would fall outside SP_MIN..SP_MAX")
             self.setpoint.min_m, self.setpoint.max_m = sp["min_m"], sp["max_m"]
             if self.setpoint.source in ("fixed", "mavlink"):
-                self.setpoint.external_m = self.setpoint.clamp(sp["depth_m"])
+                self.setpoint.external_m = sp["depth_m"]
 
     def external_setpoint(self, depth_m: float, origin: str = "mavlink") -> tuple[bool, float, str]:
         """A setpoint from a bus: taken only from the source the config names, and only inside

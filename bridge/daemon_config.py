@@ -265,7 +265,16 @@ class DaemonConfig:
             # Read now, not when the daemon starts: `check` then refuses a profile a run would.
             from .setpoint import load_profile_csv
             self.profile = load_profile_csv(self.profile_path,
-                                            f"{src}: [setpoint] profile_file = {sp['profile_file']!r}: ")
+                                            f"{src}: [setpoint] profile_file = {sp['profile_file']!r}: ",
+                                            limits=(sp["min_m"], sp["max_m"]))
+        elif sp["source"] == "paper":
+            if not (sp["min_m"] <= 1.0 and 5.0 <= sp["max_m"]):
+                raise ConfigError(f"{src}: [setpoint] source = \"paper\" flies 1..5 m, outside min_m..max_m = "
+                                  f"{sp['min_m']:g}..{sp['max_m']:g}; allowed: min_m <= 1 and max_m >= 5")
+        elif not sp["min_m"] <= sp["depth_m"] <= sp["max_m"]:
+            raise ConfigError(f"{src}: [setpoint] depth_m = {sp['depth_m']:g} is outside min_m..max_m = "
+                              f"{sp['min_m']:g}..{sp['max_m']:g}; allowed: min_m <= depth_m <= max_m (a setpoint "
+                              f"outside them is refused, never clamped)")
         for key in ("endpoint", "gcs_endpoint"):
             value = r["mavlink"][key]
             problem = endpoint_problem(value) if value else None

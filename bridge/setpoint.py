@@ -11,12 +11,14 @@ from .common.config import read_regular_file
 from .common.errors import ConfigError
 
 
-def load_profile_csv(path: Path, where: str = "") -> PiecewiseLinear:
+def load_profile_csv(path: Path, where: str = "", limits: tuple[float, float] | None = None) -> PiecewiseLinear:
     """A CSV with a header row and columns time_s, depth_m.
 
     A refusal is "<where><path>: <why>"; the daemon's config passes the file
     and key that name the profile as ``where``.  The profile is read as a
     config is (config.read_regular_file): a regular file, of bounded size.
+    With ``limits`` (the config's [setpoint] min_m, max_m) a depth outside
+    them is refused with its line: a setpoint is never clamped into range.
     """
     try:
         data = read_regular_file(path, "setpoint profile")
@@ -40,6 +42,10 @@ def load_profile_csv(path: Path, where: str = "") -> PiecewiseLinear:
                 raise ValueError
         except (ValueError, IndexError):
             raise ConfigError(f"{where}{path}: line {i}: {','.join(row)!r} is not two finite numbers") from None
+        if limits is not None and not limits[0] <= z <= limits[1]:
+            raise ConfigError(f"{where}{path}: line {i}: depth {z:g} m is outside [setpoint] min_m..max_m = "
+                              f"{limits[0]:g}..{limits[1]:g}; allowed: every depth within min_m..max_m (a "
+                              f"setpoint outside them is refused, never clamped)")
         times.append(t)
         depths.append(z)
     try:
@@ -68,6 +74,20 @@ class Setpoint:
 
     def clamp(self, z: float) -> float:
         return min(max(z, self.min_m), self.max_m)
+
+    def planned_range(self) -> tuple[float, float]:
+        """The shallowest and deepest setpoint this source will give without a new command: the
+        external one in force, the profile's points (linear between them), the paper's 1..5 m,
+        or the fixed depth.  The config refuses a range outside [min_m, max_m], so the clamps
+        here hold only against a runtime change of the limits, which is refused too."""
+        if self.external_m is not None:
+            return self.external_m, self.external_m
+        if self.source == "paper":
+            return 1.0, 5.0
+        if isinstance(self._f, PiecewiseLinear):
+            return min(self._f.z), max(self._f.z)
+        z = self._f(0.0)
+        return z, z
 
     def set_external(self, depth_m: float) -> tuple[float, bool]:
         """A setpoint from outside (MAVLink): stored clamped; returns it and whether it was clamped."""

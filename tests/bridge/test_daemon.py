@@ -57,3 +57,35 @@ def test_depth_on_can_with_commands_on_mavlink_builds_and_decodes_only_what_it_h
             assert mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW not in w
         finally:
             d.close()
+
+
+def test_a_runtime_range_that_would_cut_the_planned_setpoint_is_refused(tmp_path):
+    """SP_MIN/SP_MAX/SP_DEPTH set over MAVLink: refused, the old value kept, where the setpoint
+    planned would fall outside the new range (the config refuses the same at start)."""
+    from bridge.daemon import Daemon
+    from bridge.daemon_config import DaemonConfig
+    from sim import harness
+    (tmp_path / "p.csv").write_text("time_s,depth_m\n0,2\n60,8\n")
+    cfg = harness.write_config(tmp_path / "b.toml", mavlink={"endpoint": f"udpout:127.0.0.1:{harness.free_udp_port()}"},
+                               setpoint={"source": "profile", "profile_file": "p.csv", "max_m": 20.0},
+                               failsafe={"max_depth_m": 30.0})
+    d = Daemon(DaemonConfig(cfg))
+    try:
+        ok, why = d.param_set("SP_MAX", 7.0)
+        assert not ok and "2..8 m" in why and d.cfg["setpoint"]["max_m"] == 20.0, why
+        assert d.param_set("SP_MAX", 9.0)[0] and d.setpoint.max_m == 9.0
+        ok, why = d.param_set("SP_MIN", 3.0)
+        assert not ok and d.cfg["setpoint"]["min_m"] == 0.0, why
+    finally:
+        d.close()
+    cfg = harness.write_config(tmp_path / "f.toml", mavlink={"endpoint": f"udpout:127.0.0.1:{harness.free_udp_port()}"},
+                               setpoint={"source": "fixed", "depth_m": 5.0, "max_m": 20.0},
+                               failsafe={"max_depth_m": 30.0})
+    d = Daemon(DaemonConfig(cfg))
+    try:
+        ok, why = d.param_set("SP_DEPTH", 25.0)
+        assert not ok and d.setpoint(0.0) == 5.0, why
+        assert d.param_set("SP_DEPTH", 12.0)[0] and d.setpoint(0.0) == 12.0
+        assert not d.param_set("SP_MAX", 10.0)[0] and d.setpoint.max_m == 20.0
+    finally:
+        d.close()
