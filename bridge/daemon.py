@@ -282,7 +282,8 @@ class Daemon:
             return self._refuse_setpoint(depth_m, origin,
                                          f"setpoint from {origin} ignored: [setpoint] source is {sp.source}")
         if not math.isfinite(depth_m):
-            return self._refuse_setpoint(depth_m, origin, f"setpoint {depth_m} is not a finite depth")
+            return self._refuse_setpoint(depth_m, origin, f"setpoint {depth_m} from {origin} refused: not a finite "
+                                                          f"depth")
         if not sp.min_m <= depth_m <= sp.max_m:
             return self._refuse_setpoint(depth_m, origin,
                                          f"setpoint {depth_m:g} m from {origin} refused: outside [setpoint] "

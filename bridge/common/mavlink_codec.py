@@ -333,14 +333,36 @@ class FastDecoder:
         return m
 
 
-def looks_like_mavlink(data) -> bool:
-    """Could this datagram start with a MAVLink frame?  The magic byte and the first
-    frame's length only: junk is dropped for the price of two comparisons, before
-    pymavlink's parser (which costs tens of microseconds a datagram)."""
+def whole_frames(data, max_frames: int) -> tuple[int, int]:
+    """(bytes, frames): the whole MAVLink frames a datagram starts with, back to back, at most
+    max_frames of them.  Headers only (magic, payload length, the signed flag), nothing decoded.
+
+    What follows them (a frame cut short, junk, frames beyond max_frames) is not for pymavlink:
+    its parser looks for a frame at every byte of junk, tens of microseconds each, so a 60 kB
+    datagram that only starts like a frame costs it 10 ms, and one of 5000 empty frames 40 ms.
+    (0, 0) is junk: the datagram does not start with a whole frame."""
     n = len(data)
-    if n >= 12 and data[0] == 0xFD:
-        return n >= 12 + data[1] + (13 if data[2] & 0x01 else 0)
-    return n >= 8 and data[0] == 0xFE and n >= 8 + data[1]
+    i = k = 0
+    while k < max_frames and i < n:
+        magic = data[i]
+        if magic == 0xFD and n - i >= 12:
+            end = i + 12 + data[i + 1] + (13 if data[i + 2] & 0x01 else 0)
+        elif magic == 0xFE and n - i >= 8:
+            end = i + 8 + data[i + 1]
+        else:
+            break
+        if end > n:
+            break
+        i = end
+        k += 1
+    return i, k
+
+
+def is_checked(msg) -> bool:
+    """Did pymavlink check this message's CRC?  Not for BAD_DATA, and not for a frame of a
+    message ID the dialect does not know (MAVLink_unknown: no CRC_EXTRA to check it with), which
+    random bytes are full of."""
+    return not isinstance(msg, (mavlink.MAVLink_bad_data, mavlink.MAVLink_unknown))
 
 
 

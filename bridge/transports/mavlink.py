@@ -25,9 +25,10 @@ from ..common.ardusub import PARAM_BARO_PRIMARY, gnd_press_param, mode_number
 from ..common.counters import Counters
 from ..common.errors import ConfigError, EndpointError, SigningKeyError
 from ..common.mavlink_codec import (RC_IGNORE, FastDecoder, ballast_to_relays, ballast_to_servo_us, connect,
-                                    decode_datagram, frame_msgid, is_datagram, link_fd, load_signing_key,
-                                    looks_like_mavlink, mavlink, msg_ids, override_channels, pressure_to_depth_m,
-                                    pwm_pct_to_us, relative_alt_to_depth_m, setup_signing, vfr_alt_to_depth_m)
+                                    decode_datagram, frame_msgid, is_checked, is_datagram, link_fd,
+                                    load_signing_key, mavlink, msg_ids, override_channels, pressure_to_depth_m,
+                                    pwm_pct_to_us, relative_alt_to_depth_m, setup_signing, vfr_alt_to_depth_m,
+                                    whole_frames)
 from ..common.ratelog import RateLimitedLog
 from ..depth import DepthValidator
 from . import ActuatorSink, Transport
@@ -46,6 +47,7 @@ PARAM_READ_RETRY_S = 1.0
 PARAM_READ_TRIES = 3
 TEXT_LOG_PER_S = 5.0      # the autopilot's STATUSTEXT: at most this many log lines a second, the rest counted
 DRAIN_MAX = 256          # messages handled per poll pass, so a flood cannot hold a tick
+FRAMES_MAX = 128         # frames parsed of one datagram (1500 bytes hold at most 125); the rest is dropped
 DROP_MAX = 65536         # foreign and junk datagrams dropped per pass (cheaply: they are not parsed)
 BACKLOG_MAX = 16384      # ... and after a stall of the loop, so what came meanwhile is all read at once
 GCS_PEERS_MAX = 4        # ground stations heard on one udpin gcs_endpoint
@@ -409,7 +411,8 @@ class MavlinkNode(Transport, ActuatorSink):
                         emptied = peer is None or dropped_n + peer.foreign - foreign0 < DROP_MAX
                         break
                     data, addr = got
-                    if not looks_like_mavlink(data):
+                    end, frames = whole_frames(data, FRAMES_MAX)
+                    if not frames:
                         dropped_n += 1
                         self._counters.inc("rx_junk")         # not a MAVLink frame: not parsed
                         self.rlog.warning("junk", "ignored datagrams that are not MAVLink (from %s:%d; counted as "
@@ -430,14 +433,16 @@ class MavlinkNode(Transport, ActuatorSink):
                             self._frame_sink(latest_sp[0], last_rx_realtime_s(conn.port) if self._kstamp[conn]
                                              else None)
                         continue
-                    handled += 1
-                    data = bytes(data)
+                    # The budget counts frames, not datagrams: one datagram may carry FRAMES_MAX.
+                    handled += frames
+                    cut = len(data) - end
+                    data = bytes(data[:end]) if cut else bytes(data)
                     self._rx_addr = addr
                     msgs, dropped, skipped = decode_datagram(conn, data, self._wanted, post=False, fast=self._fast)
                     if not skipped:
                         self._rx_conn, self._rx_t = conn, None     # taken when a handler asks
-                    if dropped:
-                        self._bad("truncated", f"{dropped} bytes of an unfinished frame")
+                    if dropped or cut:
+                        self._bad("truncated", f"{dropped + cut} bytes after the datagram's whole frames")
                     unix = None
                     if self._frame_sink is not None and self._kstamp[conn]:
                         unix = last_rx_realtime_s(conn.port)      # the tlog's time: the arrival
@@ -450,8 +455,8 @@ class MavlinkNode(Transport, ActuatorSink):
                         continue
                     if msgs and peer is not None:
                         peer.heard(addr)
-                        if conn is not self.ap and any(m.get_type() != "BAD_DATA" for m in msgs):
-                            self._offer_peer(conn, False)      # a ground station: any valid frame
+                        if conn is not self.ap and any(is_checked(m) for m in msgs):
+                            self._offer_peer(conn, False)      # a ground station: any frame whose CRC checked
                 else:
                     msg = conn.recv_msg()
                     if msg is None:
@@ -618,10 +623,9 @@ class MavlinkNode(Transport, ActuatorSink):
         if msg.type_mask & mavlink.POSITION_TARGET_TYPEMASK_Z_IGNORE:
             self._bad("setpoint_z_ignored", "SET_POSITION_TARGET_LOCAL_NED with z ignored")
             return
-        if not math.isfinite(msg.z):
-            self._bad("setpoint_not_finite", f"z = {msg.z}")
-            return
-        self.on_setpoint(float(msg.z))          # NED z is positive down: a depth
+        # NED z is positive down: a depth.  NaN and infinity too go to the daemon, which refuses
+        # them as it refuses 1e38 (counted, logged, an event and a STATUSTEXT), on every bus.
+        self.on_setpoint(float(msg.z))
 
     # -- PARAM protocol ---------------------------------------------------------
     def _param_value(self, conn, name: str, value: float, index: int, count: int) -> None:

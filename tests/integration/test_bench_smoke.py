@@ -38,6 +38,9 @@ def test_the_flood_bench_drops_every_datagram_it_sends_and_compares_with_a_floor
     assert all(x > 0 and math.isfinite(x) for x in r["node_us"] + r["floor_us"])
     assert [row[0] for row in r["rows"]][:3] == ["drop one foreign datagram, median", "bare recvfrom_into, median",
                                                  "drop / bare"]
+    # On an open ground-station link a pass over datagrams packed with frames is bounded: pymavlink's
+    # parser alone takes over a second for the 20 of them.
+    assert sorted(r["gcs_packed_pass_ms"])[len(r["gcs_packed_pass_ms"]) // 2] < 200, r["gcs_packed_pass_ms"]
 
 
 def test_the_startup_bench_times_the_first_tick_against_its_floors(tmp_path):

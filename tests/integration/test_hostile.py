@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import random
 import re
@@ -20,10 +21,12 @@ import time
 
 import pytest
 
+from bench.procfs import run_s
 from bridge.common.clock import Clock
 from bridge.common.mavlink_codec import connect, depth_to_pressure_hpa, mavlink
 from bridge.daemon_config import DaemonConfig
 from bridge.depth import DepthValidator
+from bridge.transports import mavlink as mavlink_node
 from bridge.transports import mavlink_udp
 from bridge.transports.mavlink import MavlinkNode
 from sim import harness
@@ -128,6 +131,100 @@ def test_junk_is_dropped_before_the_parser_and_counted(udpin):
         assert c["rx_junk"] == 50 and c.get("rx", 0) == 0 and c.get("bad_bad_data", 0) == 0
     finally:
         raw.close()
+
+@pytest.fixture
+def gcs_link(tmp_path):
+    """A node with a udpin ground-station link no ground station has spoken on yet (its places free)."""
+    vehicle = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    vehicle.bind(("127.0.0.1", 0))
+    gport = harness.free_udp_port()
+    node, _, _ = make_node(tmp_path, f"udpout:127.0.0.1:{vehicle.getsockname()[1]}",
+                           mavlink={"gcs_endpoint": f"udpin:127.0.0.1:{gport}"})
+    yield node, node.links[1], gport
+    node.close()
+    vehicle.close()
+
+
+def _magic_junk(rng, n):
+    """Random datagrams that begin like a MAVLink 2 frame: they pass a look at the first header."""
+    return [bytes([0xFD, 0, 0]) + rng.randbytes(rng.randint(9, 1400)) for _ in range(n)]
+
+
+def test_junk_never_takes_a_ground_station_place(gcs_link, mav_client):
+    """pymavlink returns a frame of an unknown message ID as a message (MAVLink_unknown), its CRC
+    unchecked: random bytes are full of them.  None of them is a ground station."""
+    node, gcs_conn, gport = gcs_link
+    rng = random.Random(5)
+    senders = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(8)]
+    try:
+        for i, d in enumerate(_magic_junk(rng, 400)):
+            senders[i % len(senders)].sendto(d, ("127.0.0.1", gport))
+            if i % 50 == 49:
+                drain(node, 1)
+        drain(node)
+        assert node.peers[gcs_conn].peers == {}, node.peers[gcs_conn].peers
+        assert node.counters().get("peer_locks", 0) == 0
+    finally:
+        for s in senders:
+            s.close()
+    gcs = mav_client(f"udpout:127.0.0.1:{gport}")
+    gcs.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+    drain(node)
+    assert node.peers[gcs_conn].peer == addr_of(gcs)          # the real one is heard
+
+
+def test_a_datagram_packed_with_frames_costs_a_bounded_parse(gcs_link):
+    """One 60 kB datagram of 5000 empty MAVLink frames, or a frame header followed by 60 kB of
+    junk, costs pymavlink's parser 10-40 ms; DRAIN_MAX of them would hold the loop for seconds.
+    A pass parses at most DRAIN_MAX frames, plus one datagram's FRAMES_MAX."""
+    node, gcs_conn, gport = gcs_link
+    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    packed = bytes([0xFD, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0]) * 5000
+    tail = bytes([0xFD, 0, 0]) + random.Random(2).randbytes(60000)
+    try:
+        for i in range(40):
+            raw.sendto(packed if i % 2 else tail, ("127.0.0.1", gport))
+        time.sleep(0.05)
+        t0 = time.perf_counter()
+        node.service(0.0)
+        pass_s = time.perf_counter() - t0
+        c = node.counters()
+        parsed = c.get("bad_bad_data", 0) + c.get("rx", 0) + c.get("rx_unused", 0)
+        assert parsed <= mavlink_node.DRAIN_MAX + mavlink_node.FRAMES_MAX, c
+        assert pass_s < 0.25, pass_s                 # before: 40 x 10-40 ms
+        for _ in range(30):                          # the rest is read over the next passes
+            node.service(0.0)
+        assert node.counters().get("bad_truncated", 0) >= 40
+    finally:
+        raw.close()
+
+
+
+def test_a_setpoint_that_is_not_a_number_is_refused_as_one_out_of_range_is(tmp_path, mav_client):
+    """NaN and infinity from the named sender: refused by the daemon like 1e38, counted, and told
+    (a STATUSTEXT, the sender's one way to learn of it), not dropped as bad input unseen."""
+    from bridge.daemon import Daemon
+    vehicle = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    vehicle.bind(("127.0.0.1", 0))
+    gport = harness.free_udp_port()
+    cfg = harness.write_config(tmp_path / "b.toml", mavlink={"endpoint": f"udpout:127.0.0.1:{vehicle.getsockname()[1]}",
+                                                            "gcs_endpoint": f"udpin:127.0.0.1:{gport}"},
+                               setpoint={"source": "mavlink", "depth_m": 2.0, "max_m": 8.0})
+    d = Daemon(DaemonConfig(cfg))
+    try:
+        gcs = mav_client(f"udpout:127.0.0.1:{gport}")
+        for z, accepted, refused in ((math.nan, 0, 1), (math.inf, 0, 2), (1e38, 0, 3), (4.0, 1, 3)):
+            texts = d.node.counters().get("statustext_sent", 0)
+            gcs.mav.set_position_target_local_ned_send(0, 255, 191, mavlink.MAV_FRAME_LOCAL_NED, 0b110111111011,
+                                                       0, 0, z, 0, 0, 0, 0, 0, 0, 0, 0)
+            drain(d.node)
+            assert (d.setpoints_accepted, d.setpoints_refused) == (accepted, refused), z
+            if z != z:
+                assert d.node.counters().get("statustext_sent", 0) == texts + 1      # the first refusal: told
+        assert d.setpoint.external_m == 4.0
+    finally:
+        d.close()
+        vehicle.close()
 
 
 def test_a_silent_autopilot_may_be_replaced_by_a_valid_heartbeat_from_a_new_port(tmp_path):
@@ -238,12 +335,17 @@ def _pair(procs, tmp_path, link):
                      str(SPEEDUP), "--initial-depth", "3"], "vehicle")
     else:                                          # as config/bridge.toml: we send to the vehicle
         port = harness.free_udp_port()
+        # "gcs": a udpin ground-station endpoint beside it, that no ground station has spoken on
+        gport = harness.free_udp_port()
+        mav = {"gcs_endpoint": f"udpin:127.0.0.1:{gport}"} if link == "gcs" else {}
         procs.vehicle(port, "--initial-depth", "3", "--speedup", str(SPEEDUP))
-        b = procs.bridge(bridge_cfg(tmp_path, port, setpoint=sp), "--speedup", str(SPEEDUP))
+        b = procs.bridge(bridge_cfg(tmp_path, port, setpoint=sp, mavlink=mav), "--speedup", str(SPEEDUP))
     assert harness.wait_for(lambda: "in control at" in procs.log("bridge"), 60), procs.log("bridge")
     if link == "udpin":
         assert harness.wait_for(lambda: "listening to 127.0.0.1:" in procs.log("bridge"), 30), procs.log("bridge")
         return b, dport
+    if link == "gcs":
+        return b, gport
     return b, _udp_ports_of(b.pid)[0]
 
 
@@ -267,30 +369,32 @@ def _udp_ports_of(pid):
 
 
 FLOOD_PER_S = 50_000          # the reproduction's rate
+PACKED_PER_S = 200            # 60 kB datagrams that start like MAVLink: 12 MB a second
 
 
-def _flood(port, seconds, n_senders):
-    """Random 1-280-byte datagrams from n_senders source ports, FLOOD_PER_S of them a second."""
-    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n_senders)]
+def _flood(socks, port, seconds, kind="random"):
+    """Datagrams from the sockets in turn, for seconds: "random", 1-280 random bytes, FLOOD_PER_S
+    a second; "packed", PACKED_PER_S a second of 5000 empty MAVLink frames or a frame header and
+    60 kB of random bytes (each costs pymavlink's parser 10-40 ms)."""
     rng = random.Random(1)
-    blobs = [os.urandom(rng.randint(1, 280)) for _ in range(512)]
+    if kind == "random":
+        rate, blobs = FLOOD_PER_S, [os.urandom(rng.randint(1, 280)) for _ in range(512)]
+    else:
+        rate, blobs = PACKED_PER_S, [bytes([0xFD, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0]) * 5000,
+                                     bytes([0xFD, 0, 0]) + rng.randbytes(60000)]
     t0 = time.monotonic()
     sent, i, end = 0, 0, t0 + seconds
-    try:
-        while time.monotonic() < end:
-            ahead = sent / FLOOD_PER_S - (time.monotonic() - t0)
-            if ahead > 0:
-                time.sleep(ahead)
-            for _ in range(256):
-                try:
-                    socks[i % n_senders].sendto(blobs[i & 511], ("127.0.0.1", port))
-                    sent += 1
-                except OSError:
-                    pass
-                i += 1
-    finally:
-        for s in socks:
-            s.close()
+    while time.monotonic() < end:
+        ahead = sent / rate - (time.monotonic() - t0)
+        if ahead > 0:
+            time.sleep(ahead)
+        for _ in range(min(256, rate // 50)):
+            try:
+                socks[i % len(socks)].sendto(blobs[i % len(blobs)], ("127.0.0.1", port))
+                sent += 1
+            except OSError:
+                pass
+            i += 1
     return sent
 
 
@@ -300,14 +404,38 @@ def _summaries(procs):
 
 @pytest.mark.integration
 @pytest.mark.timing                   # it judges the loop's lateness after the flood: run alone
-@pytest.mark.parametrize("link, senders", [("udpin", 256), ("udpin", 1), ("udpout", 1)])
-def test_a_junk_flood_changes_nothing_and_the_loop_is_itself_a_second_after(procs, tmp_path, link, senders):
+@pytest.mark.parametrize("link, senders, kind", [("udpin", 256, "random"), ("udpin", 1, "random"),
+                                                 ("udpout", 1, "random"), ("gcs", 256, "random"),
+                                                 ("gcs", 4, "packed")])
+def test_a_junk_flood_changes_nothing_and_the_loop_is_itself_a_second_after(procs, tmp_path, link, senders, kind):
     b, port = _pair(procs, tmp_path, link)
-    sent = _flood(port, 4.0, senders)
-    flood_end = time.monotonic()
-    assert sent > 10000, sent
-    n = _summaries(procs)
-    assert harness.wait_for(lambda: _summaries(procs) >= n + 2, 30), procs.log("bridge")   # seconds of ticks after
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(senders)]
+    try:
+        sent = _flood(socks, port, 4.0, kind)
+        flood_end = time.monotonic()
+        assert sent > (10000 if kind == "random" else 400), sent
+        # The daemon's CPU in the second from 1 s after the flood's end (a measuring window):
+        # as before the flood, not a daemon still busy with it.
+        time.sleep(1.0)
+        cpu0, t0 = run_s(b.pid), time.monotonic()
+        time.sleep(1.0)
+        cpu_after = (run_s(b.pid) - cpu0) / (time.monotonic() - t0)
+        n = _summaries(procs)
+        assert harness.wait_for(lambda: _summaries(procs) >= n + 2, 30), procs.log("bridge")  # seconds of ticks after
+        # Writes go to the peer alone: none of the senders was ever sent a thing.
+        heard = 0
+        for s in socks:
+            s.setblocking(False)
+            try:
+                s.recv(512)
+                heard += 1
+            except BlockingIOError:
+                pass
+        assert heard == 0, heard
+    finally:
+        for s in socks:
+            s.close()
+    assert cpu_after < 0.5, cpu_after
     b.send_signal(signal.SIGTERM)
     assert wait_exit(b, 15) == 0
     log = procs.log("bridge")
