@@ -19,25 +19,43 @@ def _setup_logging(verbose: bool) -> None:
                         format="%(asctime)s %(levelname)-7s %(message)s", datefmt="%H:%M:%S")
 
 
-def checked_config(args):
+def checked_config(args, take_lock: bool = False):
     """The config of a run with these options, checked as far as it can be without opening a socket.
 
     The one path `check` and `run` share: the file (DaemonConfig), then what
     the run needs beside it (daemon_config.check_run: the flight log
     directory, the trace and stats files, the signing key, the endpoints).
     A config one of them refuses, the other refuses with the same message.
+
+    With ``take_lock`` (`run`) the vehicle's instance lock is taken between the
+    two, and (config, lock) returned: a second daemon on a udpin link is told
+    who holds the vehicle (exit 4), not that its port is in use (exit 3).
     """
     from .daemon_config import DaemonConfig, check_run
     cfg = DaemonConfig(args.config)
-    check_run(cfg, lockstep=args.lockstep, log_dir=args.log_dir, trace_path=args.trace, stats_path=args.stats)
-    return cfg
+    lock = None
+    if take_lock:
+        from .instance_lock import InstanceLock, vehicle_key
+        lock = InstanceLock(vehicle_key(cfg))
+        lock.acquire()
+    try:
+        check_run(cfg, lockstep=args.lockstep, log_dir=args.log_dir, trace_path=args.trace, stats_path=args.stats)
+    except BaseException:
+        if lock is not None:
+            lock.release()
+        raise
+    return (cfg, lock) if take_lock else cfg
 
 
 def cmd_run(args) -> int:
-    cfg = checked_config(args)
-    from .daemon import Daemon
-    d = Daemon(cfg, speedup=args.speedup, lockstep=args.lockstep, duration_s=args.duration,
-               trace_path=args.trace, log_dir=args.log_dir, stats_path=args.stats)
+    cfg, lock = checked_config(args, take_lock=True)
+    try:
+        from .daemon import Daemon
+        d = Daemon(cfg, speedup=args.speedup, lockstep=args.lockstep, duration_s=args.duration,
+                   trace_path=args.trace, log_dir=args.log_dir, stats_path=args.stats, instance_lock=lock)
+    except BaseException:
+        lock.release()
+        raise
     return d.run()
 
 

@@ -57,6 +57,8 @@ LOCKSTEP_READY_S = 10.0    # lockstep waits at most this long (wall) for the veh
 EXIT_REFUSED = 2           # the configured depth source was refused at start (as a bad config)
 GIL_SWITCH_S = 0.0005
 DEFER_MAX_S = 0.1          # input read at each tick is still read this often between slow ticks
+# A tick this late (wall seconds) means the loop was stopped or starved: it heard nothing meanwhile.
+STALL_S = 0.25
 SETPOINT_EVENT_S = 1.0     # setpoint changes and refusals: at most one log line and event a second each
 
 
@@ -106,10 +108,13 @@ class Daemon:
 
     def __init__(self, cfg: DaemonConfig, *, speedup: float = 1.0, lockstep: bool = False,
                  duration_s: float | None = None, trace_path: str | None = None, log_dir: str | None = None,
-                 stats_path: str | None = None, commission=None):
-        # One daemon per vehicle: the lock first, before any socket is opened.
-        self._instance = InstanceLock(vehicle_key(cfg))
-        self._instance.acquire()
+                 stats_path: str | None = None, commission=None, instance_lock: InstanceLock | None = None):
+        # One daemon per vehicle: the lock first, before any socket is opened (or taken already,
+        # by `depth-bridge run`, before its endpoint checks).
+        if instance_lock is None:
+            instance_lock = InstanceLock(vehicle_key(cfg))
+            instance_lock.acquire()
+        self._instance = instance_lock
         try:
             self._build(cfg, speedup, lockstep, duration_s, trace_path, log_dir, stats_path, commission)
         except BaseException:
@@ -186,6 +191,10 @@ class Daemon:
         # Holding is not resetting: while not in control the controller is frozen, and
         # it resumes from where it was unless the hold was long or the vehicle surfaced.
         self.held_since_s: float | None = None
+        # The last stall of the loop (mission times): what the vehicle said meanwhile may be lost
+        # (a receive buffer smaller than the stall drops the newest datagrams), so silence is
+        # timed on the time the loop was there to hear it (see _awake_age).
+        self._blind: tuple[float, float] | None = None
         self._stepped_sample_n = -1             # validator.accepted when the controller last stepped
         self.setpoints_accepted = self.setpoints_refused = 0
         self._input_gate = RateGate(SETPOINT_EVENT_S)  # setpoint logs and events an outsider can drive
@@ -564,6 +573,8 @@ class Daemon:
                 break
             now = clock.now()
             late = now - deadline
+            if late > STALL_S * clock.speedup:
+                self._blind = (deadline, now)    # stopped or starved from at least the deadline to now
             if late > T:                       # missed one or more deadlines: count, skip, no burst
                 missed = int(late // T)
                 if k_last is not None:
@@ -661,7 +672,10 @@ class Daemon:
         # Before the first sample (or heartbeat) the vehicle is waiting, not failing:
         # commands are neutral, and only after startup_timeout_s is it a failsafe.
         grace = self.cfg.failsafe.startup_timeout_s
-        age_fs = age if age is not None else (0.0 if t_s < grace else t_s)
+        # The failsafes time silence on the time the loop was there to hear it: after a stall
+        # whose newest datagrams the kernel dropped, the sample in hand is old (and not flown
+        # on), but the vehicle was not silent.  Control holds until a new sample comes.
+        age_fs = self._awake_age(sample.t_s, now_s) if age is not None else (0.0 if t_s < grace else t_s)
         hb_now = self.hb_clock.now() if self.lockstep else now_s
         # Every transport that has heard the vehicle must keep hearing it: with depth on
         # MAVLink and commands on CAN, a dead CAN bus is a lost vehicle too.
@@ -670,13 +684,14 @@ class Daemon:
             h = t.vehicle_heard_t
             if h is not None and (hb_t is None or h < hb_t):
                 hb_t = h
-        hb_age = hb_now - hb_t if hb_t is not None else (0.0 if hb_now < grace else hb_now)
+        hb_age = (hb_now - hb_t if self.lockstep else self._awake_age(hb_t, hb_now)) if hb_t is not None else \
+            (0.0 if hb_now < grace else hb_now)
         self._follow_depth_rate(now_s)
         usable = sample is not None and age is not None and age <= self.depth_timeout_s
         if usable and self._first_sample_t is None:
             self._first_sample_t = t_s
         depth = sample.depth_m if usable else None
-        frozen_s = now_s - self.validator.changed_t if usable else None
+        frozen_s = self._awake_age(self.validator.changed_t, now_s) if usable else None
         for tr in self.failsafes.update(t_s, age_fs, depth, hb_age, frozen_s):
             self._report_failsafe(tr)
         self._vehicle_holds()
@@ -744,6 +759,14 @@ class Daemon:
                              self.node.autopilot.describe() if self.node is not None else None)
             for t in self._tick_listeners:
                 t.on_tick(rec)
+
+    def _awake_age(self, t_event: float, now_s: float) -> float:
+        """now_s - t_event, less the part of it the loop spent stalled (the last stall)."""
+        age = now_s - t_event
+        b = self._blind
+        if b is not None and t_event < b[1]:
+            age -= b[1] - max(b[0], t_event)
+        return age
 
     def _commission_news(self) -> None:
         """The commissioning manoeuvre's events, logged and sent; once it is done, the daemon stops."""

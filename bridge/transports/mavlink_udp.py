@@ -11,6 +11,7 @@ bridge/common/mavlink_codec.py.
 from __future__ import annotations
 
 import errno
+import logging
 import math
 import socket
 import struct
@@ -20,6 +21,8 @@ try:
     import fcntl
 except ImportError:          # not on Windows: no kernel receive stamps there
     fcntl = None
+
+log = logging.getLogger("depth-bridge")
 
 UDP_MAX_DATAGRAM = 65535
 RCVBUF_BYTES = 4 << 20     # a UDP link's receive buffer: seconds of the autopilot's streams, so a
@@ -154,6 +157,16 @@ def _grow_rcvbuf(sock) -> None:
             break
         except OSError:
             continue
+    try:
+        got = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF) // 2     # Linux reports twice the size set
+    except OSError:
+        return
+    if got < RCVBUF_BYTES:
+        # Without CAP_NET_ADMIN (the shipped unit has none) SO_RCVBUF stops at net.core.rmem_max,
+        # 208 KiB by default: a stalled loop then finds the oldest datagrams and the kernel has
+        # dropped the newest (the loop holds until new ones come, see daemon.Daemon._awake_age).
+        log.info("UDP receive buffer %d KiB, asked for %d KiB: net.core.rmem_max limits it (set it to %d "
+                 "to keep the seconds a stall of the loop brings)", got >> 10, RCVBUF_BYTES >> 10, RCVBUF_BYTES)
 
 
 # Linux <asm-generic/sockios.h>: the kernel's receive time (CLOCK_REALTIME, struct

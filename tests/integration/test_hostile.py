@@ -18,7 +18,9 @@ import signal
 import socket
 import sys
 import time
+from pathlib import Path
 
+import numpy as np
 import pytest
 
 from bench.procfs import run_s
@@ -30,7 +32,7 @@ from bridge.transports import mavlink as mavlink_node
 from bridge.transports import mavlink_udp
 from bridge.transports.mavlink import MavlinkNode
 from sim import harness
-from tests.support.daemon import bridge_cfg, wait_exit
+from tests.support.daemon import bridge_cfg, hooked_env, wait_exit
 
 linux_only = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="SIOCGSTAMPNS is Linux's")
 ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED | mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
@@ -292,29 +294,44 @@ def test_udpout_is_connected_so_a_stranger_never_reaches_the_daemon(tmp_path):
 
 
 @linux_only
-@pytest.mark.parametrize("step_s", [2.0, -2.0, 3600.0])
+@pytest.mark.parametrize("step_s", [2.0, -2.0, 3600.0, -3600.0, 1.7e9])
 def test_a_wall_clock_step_between_arrival_and_read_does_not_age_the_sample(udpin, monkeypatch, caplog, step_s):
     """Emulated as in the reproduction: the datagram is stamped by the kernel on the old wall
-    clock, and the daemon reads it after the wall clock moved by step_s."""
+    clock, and the daemon reads it after the wall clock moved by step_s.  Datagrams the kernel
+    stamps after the step carry the new wall time, as a real step makes them (1.7e9 s: a Raspberry
+    Pi without an RTC booting at the epoch, then NTP)."""
     node, validator, clock, ap, _ = udpin
     heartbeat(ap)
     drain(node)                                     # one pass before the step: the offset is known
     time.sleep(0.05)                                # stamping switched on for the stack
     send_depth(ap, 5.0, 1000)
     time.sleep(0.02)
-    real = time.time
+    real, real_stamp = time.time, mavlink_udp.last_rx_realtime_s
+    step_at = real()
     monkeypatch.setattr(mavlink_udp.time, "time", lambda: real() + step_s)
+    import bridge.transports.mavlink as mavlink_node
+    monkeypatch.setattr(mavlink_node, "last_rx_realtime_s",
+                        lambda sock: None if (r := real_stamp(sock)) is None else r + (step_s if r >= step_at else 0.0))
     with caplog.at_level(logging.WARNING, logger="depth-bridge"):
         node.service(clock.now())
     age = clock.now() - validator.latest.t_s
     assert 0.0 <= age < 0.2, age
     assert node.counters()["clock_steps"] == 1
     assert any(f"the wall clock stepped by {step_s:+.3f} s" in r.getMessage() for r in caplog.records)
-    send_depth(ap, 5.0, 1100)                        # and after the step, samples are dated right too
+    # After the step, samples are dated right too: one read at once, and one that waited a
+    # while in the socket (a pass in between found nothing, so the offset is the new one).
+    send_depth(ap, 5.0, 1100)
     time.sleep(0.02)
     node.service(clock.now())
     age = clock.now() - validator.latest.t_s
     assert 0.0 <= age < 0.1, age
+    node.service(clock.now())
+    send_depth(ap, 5.0, 1200)
+    time.sleep(0.3)
+    node.service(clock.now())
+    age = clock.now() - validator.latest.t_s
+    assert 0.28 <= age < 0.4, age
+    assert node.counters()["clock_steps"] == 1
 
 
 # --- the real daemon beside the simulated vehicle ------------------------------------------------
@@ -449,25 +466,107 @@ def test_a_junk_flood_changes_nothing_and_the_loop_is_itself_a_second_after(proc
     assert late_wall_s.max() < 0.05 and gaps.max() < 2.0 / (10 * SPEEDUP), (late_wall_s.max(), gaps.max())
 
 
+def _udp_drops_of(pid):
+    """Datagrams the kernel dropped on a process's UDP sockets (a full receive buffer): /proc/net/udp."""
+    inodes = set()
+    for fd in os.listdir(f"/proc/{pid}/fd"):
+        try:
+            target = os.readlink(f"/proc/{pid}/fd/{fd}")
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            inodes.add(target[8:-1])
+    with open("/proc/net/udp") as f:
+        return sum(int(cols[12]) for cols in (line.split() for line in f.readlines()[1:]) if cols[9] in inodes)
+
+
 @pytest.mark.integration
-def test_a_stopped_daemon_resumes_without_a_false_failsafe(procs, tmp_path):
-    """SIGSTOP for 5 s, then SIGCONT: the loop reads all that came meanwhile (the socket holds
-    it) and the newest sample is current.  The vehicle's own failsafes are off: at 5 s without
-    overrides a real ArduSub would disarm (FS_PILOT_INPUT), which is not what this is about."""
+@pytest.mark.parametrize("rcvbuf", [None, 32768], ids=["buffer-holds-the-stall", "newest-dropped"])
+def test_a_stopped_daemon_resumes_without_a_false_failsafe(procs, tmp_path, rcvbuf):
+    """SIGSTOP for 5 s, then SIGCONT.  The vehicle's own failsafes are off: at 5 s without
+    overrides a real ArduSub would disarm (FS_PILOT_INPUT), which is not what this is about.
+
+    buffer-holds-the-stall: the socket holds all that came meanwhile, the loop reads it all at
+    once, and the first tick after has the newest sample.
+
+    newest-dropped: a receive buffer smaller than the stall, as the shipped unit gets on a
+    machine with the default net.core.rmem_max (208 KiB: a stall of about 10 s with the
+    simulator's streams; no CAP_NET_ADMIN for more), here 32 KiB so that 5 s overflow it.  The
+    kernel dropped the newest datagrams; what the loop finds is seconds old.  That is not a
+    silent vehicle: control holds until new samples come (a tick or two), then resumes from the
+    frozen controller; no failsafe, no controller reset."""
     port = harness.free_udp_port()
     procs.vehicle(port, "--initial-depth", "3", "--sitl", "fs_pilot_input=0", "--sitl", "fs_gcs_enable=0")
-    b = procs.bridge(bridge_cfg(tmp_path, port, setpoint={"source": "fixed", "depth_m": 3.0}))
+    cfg = bridge_cfg(tmp_path, port, setpoint={"source": "fixed", "depth_m": 3.0})
+    env = hooked_env(SMALL_RCVBUF_BYTES=rcvbuf) if rcvbuf else None
+    b = procs.start(["-m", "bridge.cli", "run", "--config", str(cfg), "--trace", str(tmp_path / "bridge.csv")],
+                    "bridge", extra_env=env)
     assert harness.wait_for(lambda: "in control at" in procs.log("bridge"), 60), procs.log("bridge")
+    drops0 = _udp_drops_of(b.pid)
     b.send_signal(signal.SIGSTOP)
     time.sleep(5.0)                                  # the stall under test, not a wait for readiness
+    dropped = _udp_drops_of(b.pid) - drops0
+    t_cont = time.monotonic()
     b.send_signal(signal.SIGCONT)
-    n = _summaries(procs)
-    assert harness.wait_for(lambda: _summaries(procs) >= n + 1, 30), procs.log("bridge")
+
+    def ticks_after():                               # a second of ticks after the stall, in the trace
+        try:
+            return (harness.read_trace(tmp_path / "bridge.csv")["start_mono_s"] > t_cont).sum()
+        except (OSError, ValueError, KeyError, IndexError):
+            return 0
+    assert harness.wait_for(lambda: ticks_after() >= 10, 30), procs.log("bridge")
     b.send_signal(signal.SIGTERM)
     assert wait_exit(b, 15) == 0
     log = procs.log("bridge")
     assert "failsafe entered" not in log.split("in control at", 1)[1], log
     assert "controller reset" not in log, log
+    tr = harness.read_trace(tmp_path / "bridge.csv")
+    after = tr["start_mono_s"] > t_cont
+    first = int(np.flatnonzero(after)[0])
+    if rcvbuf is None:
+        assert dropped == 0, dropped
+        assert tr["sample_age_s"][first] < 0.3, tr["sample_age_s"][first]      # the newest, read first
+    else:
+        assert dropped > 0, dropped                                         # the kernel dropped the newest
+        assert tr["sample_age_s"][first] > 1.0, tr["sample_age_s"][first]      # the case under test
+        assert "control resumes from the frozen controller" in log, log
+        # held only until new samples came
+        back = np.flatnonzero(after & np.isfinite(tr["u_c_n"]))
+        assert back.size and tr["start_mono_s"][back[0]] - t_cont < 0.5, tr["start_mono_s"][back[:1]] - t_cont
+    assert (tr["failsafe"][after] == 0).all()
+
+
+@linux_only
+@pytest.mark.integration
+def test_wall_clock_steps_give_the_real_daemon_no_false_failsafe(procs, tmp_path):
+    """Twelve steps of the wall clock (2 s, 3600 s and 1.7e9 s, forward and back), each between
+    the arrival of the datagrams waiting in the socket and their read, emulated in the daemon's
+    process for its clock and the kernel's stamps alike (tests/support/child_hooks): every one
+    detected, no failsafe, no controller reset, the flight log intact."""
+    port = harness.free_udp_port()
+    procs.vehicle(port, "--initial-depth", "3", "--sitl", "fs_pilot_input=0", "--sitl", "fs_gcs_enable=0")
+    cfg = bridge_cfg(tmp_path, port, setpoint={"source": "fixed", "depth_m": 3.0})
+    sizes = [2.0, -2.0, 3600.0, -3600.0, 1.7e9, -1.7e9]
+    steps = ",".join(f"{3.0 + 0.55 * k:.2f}:{sizes[k % len(sizes)]}" for k in range(12))
+    out = tmp_path / "steps.json"
+    b = procs.start(["-m", "bridge.cli", "run", "--config", str(cfg), "--duration", "12", "--stats",
+                     str(tmp_path / "stats.json"), "--log-dir", str(tmp_path / "flight"), "--trace",
+                     str(tmp_path / "bridge.csv")], "bridge",
+                    extra_env=hooked_env(WALL_STEPS=steps, WALL_STEPS_OUT=out))
+    assert wait_exit(b, 90) == 0, procs.log("bridge")
+    log = procs.log("bridge")
+    made = json.loads(out.read_text())
+    stats = json.loads((tmp_path / "stats.json").read_text())
+    assert made["steps"] == 12 and made["across"] >= 12, made          # the case under test, every time
+    assert stats["transports"]["mavlink"]["clock_steps"] == 12, stats["transports"]["mavlink"]
+    assert "the wall clock stepped by +2.000 s" in log
+    entries = {k: v for k, v in stats["failsafe_entries"].items() if v and k != "vehicle_disarmed"}
+    assert entries == {} and stats["controller_resets"] == 0, (entries, log)
+    assert "in control at" in log and "failsafe entered" not in log.split("in control at", 1)[1], log
+    ages = harness.from_first_control(harness.read_trace(tmp_path / "bridge.csv"))["sample_age_s"]
+    assert np.nanmax(np.abs(ages)) < 0.5, np.nanmax(np.abs(ages))      # no sample dated by a step
+    recs = [json.loads(x) for f in (tmp_path / "flight").glob("flight-*.jsonl") for x in f.read_text().splitlines()]
+    assert sum(r["type"] == "tick" for r in recs) >= 100
 
 
 @pytest.mark.integration
@@ -522,18 +621,42 @@ def test_a_setpoint_flood_is_bounded_in_the_log_the_flight_log_and_statustext(pr
     assert len(ticks) >= 0.9 * stats["ticks"]
 
 
-@pytest.mark.integration
-def test_a_second_daemon_for_the_same_vehicle_is_refused_and_the_first_flies_on(procs, tmp_path):
+def _vehicle_and_config(procs, tmp_path, link):
+    """The simulated vehicle on `link` (started) and a daemon config for it, with what the
+    refusal must name."""
+    sp = {"source": "fixed", "depth_m": 3.0}
+    if link == "udpin":                              # the vehicle sends to the daemon's port
+        dport = harness.free_udp_port()
+        cfg = harness.write_config(tmp_path / "bridge.toml", mavlink={"endpoint": f"udpin:127.0.0.1:{dport}",
+                                   "arm": True, "mode": "MANUAL"}, setpoint=sp, log={"summary_period_s": 5.0})
+        procs.start(["-m", "sim.cli", "vehicle", "--endpoint", f"udpout:127.0.0.1:{dport}", "--initial-depth", "3",
+                     "--speedup", "2"], "vehicle")
+        return cfg, f"udpin:127.0.0.1:{dport}"
+    if link == "can":                                # everything on CAN, through the vehicle's socketcand hub
+        cport = harness.free_tcp_port()
+        procs.vehicle(harness.free_udp_port(), "--initial-depth", "3", "--speedup", "2", "--can", "--can-hub", str(cport))
+        cfg = harness.write_config(tmp_path / "bridge.toml", mavlink={"endpoint": ""}, depth={"source": "CAN"},
+                                   outputs={"actuators": "can"}, can={"port": cport}, setpoint=sp,
+                                   log={"summary_period_s": 5.0})
+        return cfg, f"can socketcand 127.0.0.1:{cport} vcan0"
     port = harness.free_udp_port()
     procs.vehicle(port, "--initial-depth", "3", "--speedup", "2")
-    cfg = bridge_cfg(tmp_path, port, setpoint={"source": "fixed", "depth_m": 3.0})
+    return bridge_cfg(tmp_path, port, setpoint=sp), f"udpout:127.0.0.1:{port}"
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("link", ["udpout", "udpin", "can"])
+def test_a_second_daemon_for_the_same_vehicle_is_refused_and_the_first_flies_on(procs, tmp_path, link):
+    """On udpin the second daemon's port is taken too; it is still told who holds the vehicle
+    (exit 4), not that the port is in use (exit 3): the lock comes before the endpoint checks."""
+    cfg, names = _vehicle_and_config(procs, tmp_path, link)
     first = procs.bridge(cfg, "--speedup", "2", "--log-dir", str(tmp_path / "flight"))
     assert harness.wait_for(lambda: "in control at" in procs.log("bridge"), 60), procs.log("bridge")
     second = procs.bridge(cfg, "--speedup", "2", "--log-dir", str(tmp_path / "flight"), name="bridge2")
     assert second.wait(30) == 4, procs.log("bridge2")
     words = procs.log("bridge2")
     assert "another depth-bridge already commands this vehicle" in words and f"pid {first.pid}" in words, words
-    assert f"udpout:127.0.0.1:{port}" in words
+    assert names in words, words
     n = _summaries(procs)
     assert harness.wait_for(lambda: _summaries(procs) >= n + 1, 30)      # the first still in control
     first.send_signal(signal.SIGTERM)
@@ -544,16 +667,65 @@ def test_a_second_daemon_for_the_same_vehicle_is_refused_and_the_first_flies_on(
     assert third.wait(60) == 0, procs.log("bridge3")
 
 
+# The shipped unit's sandbox, as far as the lock sees it: ProtectSystem=strict mounts /run/lock
+# read-only, and PrivateTmp=true gives the unit a /tmp (where the lock fell back to) no other
+# process shares.  Emulated in a mount namespace of the daemon's own (unshare -m), with TMPDIR
+# for the private temporary directory.
+SANDBOX = ("mount --bind /run/lock /run/lock && mount -o remount,bind,ro /run/lock && "
+           "! touch /run/lock/.depth-bridge-probe 2>/dev/null && exec \"$@\"")
+
+
+def _can_sandbox():
+    import shutil
+    import subprocess
+    if os.geteuid() != 0 or shutil.which("unshare") is None or not os.path.isdir("/run/lock"):
+        return False
+    r = subprocess.run(["unshare", "-m", "--propagation", "private", "sh", "-c", SANDBOX, "sh", "true"],
+                       capture_output=True, timeout=10)
+    return r.returncode == 0
+
+
+@linux_only
+@pytest.mark.integration
+@pytest.mark.skipif(not _can_sandbox(), reason="needs root and unshare -m to emulate the unit's sandbox")
+@pytest.mark.parametrize("sandboxed", ["first", "second"])
+def test_a_daemon_in_the_units_sandbox_and_one_started_by_hand_do_not_both_fly(procs, tmp_path, sandboxed):
+    """Under config/depth-bridge.service /run/lock is read-only and /tmp private: a lock file
+    there, or in the temporary directory, is seen by no daemon outside the unit.  The lock in
+    the abstract socket namespace is, however each daemon's files are sandboxed."""
+    port = harness.free_udp_port()
+    procs.vehicle(port, "--initial-depth", "3", "--speedup", "2")
+    cfg = bridge_cfg(tmp_path, port, setpoint={"source": "fixed", "depth_m": 3.0})
+    private = tmp_path / "private-tmp"
+    private.mkdir()
+
+    def start(name, inside):
+        args = ["-m", "bridge.cli", "run", "--config", str(cfg), "--speedup", "2"]
+        if not inside:
+            return procs.start(args, name)
+        # unshare and sh exec the daemon: its pid is the process's
+        return procs.start(["-m", "--propagation", "private", "sh", "-c", SANDBOX, "sh", sys.executable, *args], name,
+                           program="unshare", extra_env={"TMPDIR": str(private)})
+    first = start("bridge", sandboxed == "first")
+    assert harness.wait_for(lambda: "in control at" in procs.log("bridge"), 60), procs.log("bridge")
+    second = start("bridge2", sandboxed == "second")
+    assert wait_exit(second, 30) == 4, procs.log("bridge2")
+    assert f"pid {first.pid}" in procs.log("bridge2"), procs.log("bridge2")
+    assert first.poll() is None, procs.log("bridge")
+
+
 def test_the_instance_lock_is_exclusive_names_its_holder_and_leaves_no_file(tmp_path):
+    import uuid
     from bridge.common.errors import AlreadyRunning
     from bridge.instance_lock import InstanceLock
-    a, b = InstanceLock("mavlink udpout:127.0.0.1:1 system 1", tmp_path), InstanceLock(
-        "mavlink udpout:127.0.0.1:1 system 1", tmp_path)
-    other = InstanceLock("mavlink udpout:127.0.0.1:2 system 1", tmp_path)
+    key = f"mavlink udpout:127.0.0.1:1 system {uuid.uuid4().hex}"      # unique: other runs share the namespace
+    a, b = InstanceLock(key, tmp_path), InstanceLock(key, tmp_path)
+    other = InstanceLock(key + "0", tmp_path)
     a.acquire()
     other.acquire()                                  # another vehicle: its own lock
-    with pytest.raises(AlreadyRunning, match=f"pid {os.getpid()}, mavlink udpout:127.0.0.1:1 system 1"):
+    with pytest.raises(AlreadyRunning, match=f"pid {os.getpid()}"):
         b.acquire()
+    assert a.path.read_text() == f"pid {os.getpid()}, {key}\n"
     a.release()
     assert not a.path.exists()
     b.acquire()                                      # free again once released
@@ -561,3 +733,91 @@ def test_the_instance_lock_is_exclusive_names_its_holder_and_leaves_no_file(tmp_
     b.release()
     other.release()
     assert list(tmp_path.iterdir()) == []
+
+
+@linux_only
+def test_the_instance_lock_holds_whatever_directory_each_daemon_can_write(tmp_path):
+    """A daemon under the unit writes its lock file where the unit lets it (its private /tmp:
+    /run/lock is read-only there), one started by hand in /run/lock: two directories, one
+    vehicle.  The second is refused all the same."""
+    import uuid
+    from bridge.common.errors import AlreadyRunning
+    from bridge.instance_lock import InstanceLock
+    key = f"mavlink udpout:127.0.0.1:14550 system {uuid.uuid4().hex}"
+    (tmp_path / "unit").mkdir()
+    (tmp_path / "hand").mkdir()
+    a = InstanceLock(key, tmp_path / "unit")
+    a.acquire()
+    try:
+        with pytest.raises(AlreadyRunning, match=f"pid {os.getpid()}"):
+            InstanceLock(key, tmp_path / "hand").acquire()
+    finally:
+        a.release()
+    b = InstanceLock(key, tmp_path / "hand")
+    b.acquire()
+    b.release()
+
+
+def test_one_vehicle_is_one_lock_however_its_endpoint_is_spelled():
+    from bridge.instance_lock import vehicle_key
+
+    def key(endpoint, **can):
+        cfg = {"outputs": {"actuators": "can" if can else "mavlink"},
+               "mavlink": {"endpoint": endpoint, "autopilot_system_id": 1},
+               "can": {"interface": "socketcand", "channel": "vcan0", "port": 29536, **can}}
+        return vehicle_key(cfg)
+    assert key("udpout:localhost:14550") == key("udpout:127.0.0.1:14550")
+    assert key("udp:127.0.0.1:14550") == key("udpin:127.0.0.1:14550")
+    assert key("udpout:127.0.0.1:14550") != key("udpout:127.0.0.1:14551")
+    assert key("", host="localhost") == key("", host="127.0.0.1")
+
+
+@linux_only
+@pytest.mark.skipif(os.geteuid() != 0, reason="another user's lock file needs root to make")
+@pytest.mark.parametrize("holder_alive", [True, False])
+def test_another_users_lock_file_refuses_or_yields_but_never_crashes(tmp_path, holder_alive):
+    """The unit's UMask=0027 made the lock file 0640: another user could not open it at all, and
+    its daemon died with a PermissionError traceback (exit 1, restarted every 2 s), whether the
+    holder was alive or long dead.  Now the file is made 0644 whatever the umask; and a file
+    nobody else may read (left by a killed daemon) yields to the socket lock."""
+    import subprocess
+    import uuid
+    from bridge.instance_lock import InstanceLock
+    shared = tmp_path / "lock"
+    shared.mkdir()
+    shared.chmod(0o1777)
+    tmp_path.chmod(0o755)
+    key = f"mavlink udpout:127.0.0.1:14550 system {uuid.uuid4().hex}"
+    old = os.umask(0o027)
+    try:
+        held = InstanceLock(key, shared)
+        held.acquire()
+    finally:
+        os.umask(old)
+    assert held.path.stat().st_mode & 0o777 == 0o644
+    if not holder_alive:
+        path = held.path
+        held.release()
+        path.write_text("pid 1, left by a killed daemon\n")
+        path.chmod(0o600)                               # as the unit's umask would leave it (0640) or worse
+    code = ("import sys; sys.path.insert(0, sys.argv[1]);\n"
+            "from bridge.instance_lock import InstanceLock\n"
+            "from bridge.common.errors import AlreadyRunning\n"
+            "try:\n    InstanceLock(sys.argv[2], __import__('pathlib').Path(sys.argv[3])).acquire(); print('took it')\n"
+            "except AlreadyRunning as e:\n    print('refused:', e)\n")
+
+    def drop():
+        os.setgroups([])
+        os.setgid(65534)
+        os.setuid(65534)
+    from tests.integration.test_systemd import interpreter_for_nobody
+    python, env = interpreter_for_nobody(drop)
+    root = str(Path(__file__).resolve().parents[2])
+    r = subprocess.run([python, "-c", code, root, key, str(shared)], preexec_fn=drop, capture_output=True,
+                       text=True, timeout=60, env=env, cwd=root)
+    assert r.returncode == 0, r.stderr
+    if holder_alive:
+        assert r.stdout.startswith("refused:") and f"pid {os.getpid()}" in r.stdout, r.stdout
+        held.release()
+    else:
+        assert r.stdout.startswith("took it"), r.stdout

@@ -63,7 +63,9 @@ def test_the_unit_runs_as_a_user_with_no_capabilities():
     assert d["User"] == ["depthbridge"] and d["Group"] == ["depthbridge"]
     assert d["CapabilityBoundingSet"] == [""] and d["AmbientCapabilities"] == [""]
     assert d["NoNewPrivileges"] == ["true"]
-    assert "2 3" in d["RestartPreventExitStatus"][0]       # a bad config is not restarted in a loop
+    # A bad config, a bad endpoint, a second daemon for the vehicle: not restarted in a loop.
+    assert set(d["RestartPreventExitStatus"][0].split()) >= {"2", "3", "4"}
+    assert "/run/lock" in " ".join(d["ReadWritePaths"])       # the instance lock's file, shared
     assert d["KillSignal"] == ["SIGTERM"]                   # the signal that sends neutral, then exits 0
 
 

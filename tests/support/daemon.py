@@ -1,8 +1,10 @@
 """The daemon as the integration tests run it: its config on a vehicle's UDP port, its answer, its exit."""
 from __future__ import annotations
 
+import os
 import subprocess
 import time
+from pathlib import Path
 
 from bridge.common.mavlink_codec import mavlink
 from sim import harness
@@ -31,3 +33,14 @@ def wait_exit(p, timeout_s):
         return p.wait(timeout_s)
     except subprocess.TimeoutExpired:
         return None
+
+
+# Test-only hooks for a daemon child (tests/support/child_hooks/sitecustomize.py): a small UDP
+# receive buffer, emulated wall-clock steps.
+HOOKS_PATH = str(Path(__file__).resolve().parent / "child_hooks")
+
+
+def hooked_env(**variables) -> dict:
+    """extra_env for harness.start: the hooks directory first on PYTHONPATH, and their variables."""
+    path = os.pathsep.join(p for p in (HOOKS_PATH, os.environ.get("PYTHONPATH", "")) if p)
+    return {"PYTHONPATH": path, **{k: str(v) for k, v in variables.items()}}
