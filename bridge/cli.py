@@ -59,11 +59,21 @@ def cmd_run(args) -> int:
     return d.run()
 
 
-def commission_config(args):
-    """The config and the plan of `depth-bridge commission`: run's checks, then the [commission] section
+def commission_config(args, take_lock: bool):
+    """The config, the plan and the instance lock (None without take_lock) of `depth-bridge
+    commission`: run's checks with the lock taken as run takes it, then the [commission] section
     (with the keys of --plan FILE in place of the config's), checked against the rest of the config."""
     from .commission import plan_from_config
-    cfg = checked_config(args)
+    cfg, lock = checked_config(args, take_lock=True) if take_lock else (checked_config(args), None)
+    try:
+        return (*_commission_plan(args, cfg, plan_from_config), lock)
+    except BaseException:
+        if lock is not None:
+            lock.release()
+        raise
+
+
+def _commission_plan(args, cfg, plan_from_config):
     src = str(args.config)
     if args.plan:
         from .common.config import load_toml, validate
@@ -77,7 +87,16 @@ def commission_config(args):
 
 
 def cmd_commission(args) -> int:
-    cfg, plan = commission_config(args)
+    cfg, plan, lock = commission_config(args, take_lock=not args.show_plan)
+    try:
+        return _commission(args, cfg, plan, lock)
+    except BaseException:
+        if lock is not None:
+            lock.release()          # a daemon that was built holds it and releases it itself
+        raise
+
+
+def _commission(args, cfg, plan, lock) -> int:
     from .commission import Commission
     cm = Commission(plan)
     total = cm.schedule.total_s
@@ -101,7 +120,8 @@ def cmd_commission(args) -> int:
         "commissioning: band %g..%g m, settle at %g m, then %d phases, %.0f s", plan.depth_min_m,
         plan.depth_max_m, cm.setpoint_m, len(cm.schedule.phases), total)
     d = Daemon(cfg, speedup=args.speedup, lockstep=args.lockstep, duration_s=args.duration,
-               trace_path=args.trace, log_dir=args.log_dir, stats_path=args.stats, commission=cm)
+               trace_path=args.trace, log_dir=args.log_dir, stats_path=args.stats, commission=cm,
+               instance_lock=lock)
     rc = d.run()
     files = [str(d.flightlog.dir / f) for f in d.flightlog.counters()["files"]]
     logs = "flight log " + (", ".join(files) if files else "(nothing written)")

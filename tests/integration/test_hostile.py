@@ -657,6 +657,11 @@ def test_a_second_daemon_for_the_same_vehicle_is_refused_and_the_first_flies_on(
     words = procs.log("bridge2")
     assert "another depth-bridge already commands this vehicle" in words and f"pid {first.pid}" in words, words
     assert names in words, words
+    # The commissioning manoeuvre is a daemon too: refused alike, before its endpoint checks.
+    cm = procs.start(["-m", "bridge.cli", "commission", "--config", str(cfg), "--log-dir", str(tmp_path / "flight")],
+                     "commission2")
+    assert cm.wait(30) == 4, procs.log("commission2")
+    assert f"pid {first.pid}" in procs.log("commission2"), procs.log("commission2")
     n = _summaries(procs)
     assert harness.wait_for(lambda: _summaries(procs) >= n + 1, 30)      # the first still in control
     first.send_signal(signal.SIGTERM)
