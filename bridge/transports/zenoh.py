@@ -139,11 +139,12 @@ class ZenohTransport(Transport):
         self._thread: threading.Thread | None = None
         self._session = None
         self._last: TickRecord | None = None
-        self._last_wall_s = 0.0          # time.time() at the last tick
+        self._last_wall_s = 0.0          # time.time() at the last tick (the telemetry's timestamp)
+        self._last_mono_s = 0.0          # time.monotonic() at the last tick (its age: a clock step moves no age)
         self._warn = RateLimitedLog(log)
         self._tick_t = 0.0                       # mission time of the tick in progress (events are stamped with it)
         self._n_ticks = 0
-        self._t0_wall = time.time()
+        self._t0_mono = time.monotonic()
         # Counters: c_loop written by the loop thread, c_pub by the publisher thread, and the
         # event and command counters (written from Zenoh's threads too) under self._lock.
         self.c_loop = {"records_queued": 0, "records_dropped_queue": 0, "commands_applied": 0,
@@ -166,6 +167,7 @@ class ZenohTransport(Transport):
         wall = time.time()
         self._last = rec
         self._last_wall_s = wall
+        self._last_mono_s = time.monotonic()
         self._n_ticks += 1
         if self._status_q:
             self._answer_status()
@@ -326,7 +328,7 @@ class ZenohTransport(Transport):
         body = self.endpoint.status()
         now = time.time()
         doc = {"schema": SCHEMA_VERSION, "kind": "status", "vehicle": self.vehicle, "wall_time_s": now,
-               "uptime_s": now - self._t0_wall, "state": state, **body}
+               "uptime_s": time.monotonic() - self._t0_mono, "state": state, **body}
         z = self.cfg["zenoh"]
         doc["config"]["zenoh"] = {"mode": self.mode, "connect": endpoints(self.zconf, "connect"),
                                   "listen": endpoints(self.zconf, "listen"), "lease_s": z["lease_s"],
@@ -346,7 +348,7 @@ class ZenohTransport(Transport):
                 late.append(self._status_q.popleft())
         if not late:
             return
-        last = "no tick yet" if self._last is None else f"the last tick was {time.time() - self._last_wall_s:.1f} s ago"
+        last = "no tick yet" if self._last is None else f"the last tick was {time.monotonic() - self._last_mono_s:.1f} s ago"
         reason = f"the control loop did not answer within {self.status_wait_s:g} s ({last})"
         self._warn.warning("status_unanswered", "zenoh: status query unanswered: %s", reason)
         text = dumps(_error_doc(reason))
