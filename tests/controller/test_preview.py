@@ -136,12 +136,12 @@ def test_adaptive_preview_lag_is_the_identified_time_constant_floored_at_the_mod
 
 
 def test_the_setpoint_ahead_is_planned_or_none(tmp_path):
-    """The daemon's side: a profile (or the paper's) is known ahead and clamped like the setpoint;
-    a setpoint from MAVLink or Zenoh has no future (None)."""
-    cfg = DaemonConfig(write_config(tmp_path / "a.toml", setpoint={"source": "paper", "max_m": 4.5}))
+    """The daemon's side: a profile (or the paper's) is known ahead, held at its ends; a setpoint
+    from MAVLink or Zenoh has no future (None)."""
+    cfg = DaemonConfig(write_config(tmp_path / "a.toml", setpoint={"source": "paper"}))
     sp = Setpoint(cfg)
     assert sp.ahead(150.0, 10.0) == pytest.approx(paper_profile(160.0))
-    assert sp.ahead(50.0, 10.0) == 4.5                                      # clamped to max_m
+    assert sp.ahead(50.0, 10.0) == 5.0 and sp.ahead(300.0, 10.0) == 1.0
     sp.set_external(3.0)
     assert sp.ahead(150.0, 10.0) is None and sp(150.0) == 3.0
     prof = tmp_path / "p.csv"
