@@ -30,8 +30,9 @@ test: $(STAMP)
 	$(PY) -m pytest -q -m 'timing and not e2e'
 	$(PY) -m pytest -q -n $(TEST_WORKERS) -m 'not timing and not e2e'
 
-# Commission, identify and design end to end through the daemon and the simulated vehicle (about
-# 3 minutes, alone on a quiet machine); not yet reliable enough for make test.
+# Commission, identify and design end to end through the daemon and the simulated vehicle on its own
+# clock at 2x (about 2.5 minutes, alone on a quiet machine: its command timing is the machine's);
+# make test flies the same chain in lockstep.
 test-e2e: $(STAMP)
 	$(PY) -m pytest -q -m e2e
 

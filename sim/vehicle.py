@@ -46,9 +46,11 @@ Lockstep (``--lockstep RATE_HZ``).  Time does not run on the clock.  Protocol:
    is applied (commands before it, arming included, are already applied), the plant
    advances by exactly 1/RATE_HZ (n = round(physics_rate_hz / RATE_HZ) steps of
    1/(RATE_HZ n)) with the autopilot's output at the tick's start, and one
-   SCALED_PRESSURE2 + GLOBAL_POSITION_INT with the exact new depth (no noise,
-   resolution or delay) and time_boot_ms = round(ticks / RATE_HZ * 1000) goes out,
-   then a SERVO_OUTPUT_RAW.  The autopilot's depth loop runs once per tick.
+   SCALED_PRESSURE2 + GLOBAL_POSITION_INT with time_boot_ms = round(ticks / RATE_HZ
+   * 1000) goes out, then a SERVO_OUTPUT_RAW.  Its depth is the exact new depth, or,
+   with a sensor ([sitl] noise_m, resolution_m or delay_s not 0), the newest
+   reading the sensor delivered by then (the true depth measured at each tick,
+   delay_s late).  The autopilot's depth loop runs once per tick.
 4. If no tick has arrived for 0.5 s wall since the last sample went out, the last
    sample is re-sent unchanged (same time_boot_ms), and again every 0.5 s.
 5. Fault windows count simulated seconds since the first tick (no fault before it).
@@ -536,6 +538,8 @@ class SimVehicle:
         self._tick_dt = 1.0 / rate
         self._nsub = max(1, int(round(self.phys_rate / rate)))
         self._sub_dt = self._tick_dt / self._nsub
+        sn = self.sensor
+        self._lockstep_sensor = sn.noise_m > 0 or sn.resolution_m > 0 or sn.delay_s > 0
         mono = time.monotonic
         next_hb = mono()
         self._next_send: float | None = None
@@ -567,8 +571,11 @@ class SimVehicle:
         self.sim_t = t = self._ticks / self._rate
         self.plant.state.t_s = t
         st = self.plant.state
-        depth, heave, nan = self.faults.apply_to_sensor(t, st.depth_m, st.heave_m_s)
-        reading = DepthReading(t, depth, heave, nan)
+        if self._lockstep_sensor:
+            reading = self._sensed(t, st.depth_m, st.heave_m_s)
+        else:
+            depth, heave, nan = self.faults.apply_to_sensor(t, st.depth_m, st.heave_m_s)
+            reading = DepthReading(t, depth, heave, nan)
         self._send_out(self.ap.on_depth(reading), t)
         self._last_sample = (t, reading, self.faults.active("depth-dropout", t))
         self._send_sample(self._last_sample)
@@ -576,8 +583,29 @@ class SimVehicle:
         if self.opt.duration_s is not None and t >= self.opt.duration_s - 1e-9:
             self.stop("duration")
 
+    def _sensed(self, t: float, depth_m: float, heave_m_s: float) -> DepthReading:
+        """Lockstep through the sensor ([sitl] noise_m, resolution_m, delay_s): the true state at
+        t is measured and queued, and the tick's sample is the newest reading delivered by t,
+        stamped t.  At the first tick the delay line is filled with the initial state, measured
+        at 0 and once a tick before it over the delay, so every tick has a reading whatever the
+        delay."""
+        sensor = self.sensor
+        if self._ticks == 1:
+            back = int(math.ceil(sensor.delay_s * self._rate - 1e-9))
+            for i in range(back, 0, -1):
+                sensor.sample(t - i * self._tick_dt, self._initial_state[0], self._initial_state[1])
+        sensor.sample(t, depth_m, heave_m_s)
+        got = None
+        while sensor.next_delivery_s() <= t + 1e-9:
+            got = sensor.pop()
+        if got is None:                      # (no delay line: cannot happen with the fill above)
+            return self._last_sample[1]
+        _, depth, heave, nan = got
+        return DepthReading(t, depth, heave, nan)
+
     def _first_contact(self) -> None:
         st = self.plant.state
+        self._initial_state = (st.depth_m, st.heave_m_s)
         reading = DepthReading(0.0, st.depth_m, st.heave_m_s, False)
         self._send_out(self.ap.on_depth(reading), 0.0)
         self._last_sample = (0.0, reading, False)

@@ -5,7 +5,8 @@ unlike, a thrust lag, a pump start delay, flows that change with depth, a leaky 
 (2 mm), delayed (0.2 s) depth sensor:
 
 1. `depth-sim vehicle --config V.toml` plays the vehicle and `depth-bridge commission` flies the
-   commissioning manoeuvre through it, on loopback, at a speedup, with a shorter plan;
+   commissioning manoeuvre through it, on loopback, with a shorter plan: in lockstep, and on the
+   vehicle's own clock at a speedup (CLOCKS);
 2. `depth-sim identify` fits the flight log; every value it identifies is the truth (the vehicle
    file the simulator was given) within its stated interval, by the criterion of
    tests/sim/test_fit.py; what it reports as not identifiable is only what this log cannot show;
@@ -27,14 +28,14 @@ latency), the depth gives the vehicle's time of each reading received (the clock
 reading's age); their difference, without the offset, is the delay's truth.  The same alignment
 gives the truth of the state at the log's start (z0_m, w0_m_s) and of what the fit calls noise.
 
-The command timing.  The fit puts every command at the time the daemon sent it; the vehicle's
-autopilot applies it at its next physics step, as ArduSub does at its next 400 Hz loop (the
-vehicles here run their physics at 400 Hz for that), after the link's latency, and at a speedup
-every wall-clock millisecond of the link is `speedup` milliseconds of the vehicle's.  A command
-applied late is an impulse the model does not know of; identify's intervals count a standard
-deviation of 0.72 ms of it (a 2.5 ms loop), which covers SPEEDUP = 2 on a quiet machine (the
-test is marked timing: it runs alone).  The three flights fly at once (each pair of processes
-mostly idle at 2x).
+The command timing.  The fit puts every command at the time the daemon sent it.  In lockstep
+that is when the vehicle applies it.  On the vehicle's own clock its autopilot applies it at its
+next physics step, as ArduSub does at its next 400 Hz loop (the vehicles here run their physics
+at 400 Hz for that), after the link's latency, and at a speedup every wall-clock millisecond of
+the link is `speedup` milliseconds of the vehicle's.  A command applied late is an impulse the
+model does not know of; identify's intervals count a standard deviation of 0.72 ms of it (a
+2.5 ms loop), which covers SPEEDUP = 2 on a quiet machine (that flight is marked timing and e2e:
+make test-e2e runs it alone).  The three flights of a clock fly at once.
 """
 from __future__ import annotations
 
@@ -56,7 +57,7 @@ from sim.tuning import compare
 from sim.vehicle_config import load_vehicle
 from tests.support.daemon import wait_exit
 
-pytestmark = [pytest.mark.integration, pytest.mark.timing, pytest.mark.e2e]
+pytestmark = pytest.mark.integration
 
 ROOT = Path(__file__).resolve().parents[2]
 SPEEDUP = 2.0
@@ -259,11 +260,23 @@ def bridge_file(d: Path, name: str, port: int) -> Path:
                                 commission={**PLAN, **spec["plan"]})
 
 
-@pytest.fixture(scope="module")
-def flights(tmp_path_factory):
-    """Every vehicle's commissioning flight, flown at the same time (each a vehicle and a daemon,
-    mostly idle at this speedup): {name: (directory, vehicle file, daemon's exit code, its log)}."""
-    tmp = tmp_path_factory.mktemp("commissioning")
+# How the vehicle's time runs (the module docstring's "The command timing"):
+# - lockstep: one command tick of the daemon, one tick of the vehicle, whose sensor measures at
+#   each tick and delivers delay_s later; exact command times, so the machine's load does not
+#   matter (make test);
+# - free: the vehicle's own clock at SPEEDUP, commands taken at its next 400 Hz physics step after
+#   they arrive; the machine's scheduling is in the command times (make test-e2e, alone on a quiet
+#   machine: at 2x a loaded machine's jitter is more than identify's default allows for).
+CLOCKS = {"lockstep": (["--lockstep", "10"], ["--lockstep"]),
+          "free": (["--speedup", str(SPEEDUP)], ["--speedup", str(SPEEDUP)])}
+
+
+@pytest.fixture(scope="module", params=["lockstep", pytest.param("free", marks=[pytest.mark.timing, pytest.mark.e2e])])
+def flights(request, tmp_path_factory):
+    """Every vehicle's commissioning flight, flown at the same time (each a vehicle and a daemon):
+    {name: (directory, vehicle file, daemon's exit code, its log)}."""
+    vehicle_clock, daemon_clock = CLOCKS[request.param]
+    tmp = tmp_path_factory.mktemp(f"commissioning-{request.param}")
     ps = harness.Procs(tmp)
     try:
         daemons = {}
@@ -273,9 +286,9 @@ def flights(tmp_path_factory):
             port = harness.free_udp_port()
             ps.start(["-m", "sim.cli", "vehicle", "--config", str(vehicle_file(d, name)), "--endpoint",
                       f"udpin:127.0.0.1:{port}", "--json", str(d / "vehicle.json"), "--trace", str(d / "vehicle.csv"),
-                      "--initial-depth", str(START_M), "--speedup", str(SPEEDUP)], f"vehicle-{name}")
+                      "--initial-depth", str(START_M), *vehicle_clock], f"vehicle-{name}")
             daemons[name] = ps.start(["-m", "bridge.cli", "commission", "--config", str(bridge_file(d, name, port)),
-                                      "--speedup", str(SPEEDUP), "--log-dir", str(d / "flight")], f"bridge-{name}")
+                                      *daemon_clock, "--log-dir", str(d / "flight")], f"bridge-{name}")
         codes = {name: wait_exit(b, 400) for name, b in daemons.items()}
         ps.stop_all()                              # the vehicles: their traces are then whole
         yield {name: (tmp / name, tmp / name / "vehicle.toml", codes[name], ps.log(f"bridge-{name}"))

@@ -684,6 +684,31 @@ def test_lockstep_matches_offline_plant(vehicle, client, tmp_path):
     assert [int(r["ballast_cmd"]) for r in rows] == [0] * 8 + [1] * 12 + [-1] * 10
 
 
+def test_lockstep_through_a_delayed_sensor(vehicle, client):
+    """With a sensor delay, each tick's sample is the true depth delay_s before it (the initial
+    depth until then), stamped at the tick: one new sample per tick, none repeated."""
+    rate = 10.0
+    v = vehicle("--lockstep", rate, "--initial-depth", "2", "--net-buoyancy", "0.02", "--sitl", "delay_s=0.2")
+    c = client(v.port)
+    c.hello()
+    c.wait_for(lambda m: m.get_type() == "SCALED_PRESSURE2")
+    c.arm()
+    nsub = max(1, round(SITL["physics_rate_hz"] / rate))
+    offline = HeavePlant(VP.with_(net_buoyancy_kg=0.02), PlantState(depth_m=2.0), substeps=1)
+    true = [2.0]
+    for k in range(12):
+        c.override(us_down(100))
+        want_ms = round((k + 1) * 1000 / rate)
+        m = c.wait_for(lambda m: m.get_type() == "SCALED_PRESSURE2" and m.time_boot_ms == want_ms)
+        assert m is not None, f"no sample for tick {k + 1}"
+        for _ in range(nsub):
+            offline.advance(1.0 / rate / nsub, 0, 100)
+        true.append(offline.state.depth_m)
+        assert abs(depth_of(m) - true[max(0, k + 1 - 2)]) < 2e-5, (k, depth_of(m), true)
+    assert true[-1] - true[0] > 0.05
+    assert v.stop() == 0
+
+
 def test_lockstep_faults(vehicle, client):
     rate = 10.0
     v = vehicle("--lockstep", rate, "--initial-depth", "1",
