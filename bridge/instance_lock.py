@@ -104,7 +104,11 @@ class InstanceLock:
     def _take_socket(self) -> None:
         if not ABSTRACT:
             return
-        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM | socket.SOCK_CLOEXEC)
+        try:
+            s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM | socket.SOCK_CLOEXEC)
+        except OSError as e:              # a sandbox without AF_UNIX (RestrictAddressFamilies): the file alone
+            log.warning("instance lock: no Unix socket here (%s): the lock file alone", e.strerror or e)
+            return
         try:
             s.bind(self.abstract_name)
         except OSError as e:

@@ -740,6 +740,33 @@ def test_the_instance_lock_is_exclusive_names_its_holder_and_leaves_no_file(tmp_
     assert list(tmp_path.iterdir()) == []
 
 
+def test_without_unix_sockets_the_lock_file_alone_keeps_one_daemon(tmp_path, monkeypatch, caplog):
+    """A sandbox that forbids AF_UNIX (RestrictAddressFamilies without it): said, not raised,
+    and the file lock still refuses a second daemon."""
+    import socket
+    import uuid
+    from bridge import instance_lock
+    from bridge.common.errors import AlreadyRunning
+    real = socket.socket
+
+    def no_unix(family=-1, *a, **kw):
+        if family == socket.AF_UNIX:
+            raise OSError(97, "Address family not supported by protocol")
+        return real(family, *a, **kw)
+
+    monkeypatch.setattr(instance_lock.socket, "socket", no_unix)
+    key = f"mavlink udpout:127.0.0.1:1 system {uuid.uuid4().hex}"
+    a, b = instance_lock.InstanceLock(key, tmp_path), instance_lock.InstanceLock(key, tmp_path)
+    with caplog.at_level("WARNING", logger="depth-bridge"):
+        a.acquire()
+    assert "no Unix socket here" in caplog.text and a._sock is None
+    with pytest.raises(AlreadyRunning, match=f"pid {os.getpid()}"):
+        b.acquire()
+    a.release()
+    b.acquire()
+    b.release()
+
+
 @linux_only
 def test_the_instance_lock_holds_whatever_directory_each_daemon_can_write(tmp_path):
     """A daemon under the unit writes its lock file where the unit lets it (its private /tmp:
