@@ -873,7 +873,7 @@ def _structural(data: FlightData, fx: Fixed, db: DeadBand) -> dict[str, str]:
     return why
 
 
-def _std_errors(J: np.ndarray, resid: np.ndarray, n_free: int, timing: np.ndarray | None = None) -> np.ndarray:
+def _std_errors(J: np.ndarray, resid: np.ndarray, n_free: int, timing=None) -> np.ndarray:
     """Standard errors of a least-squares fit that stay honest when its residuals are correlated.
 
     A depth log's residuals are not white: what the model misses (a command applied a little
@@ -886,9 +886,10 @@ def _std_errors(J: np.ndarray, resid: np.ndarray, n_free: int, timing: np.ndarra
     parameter on a direction the log does not see (a singular value under 1e-9 of the largest)
     gets inf, where a pseudo-inverse would give it none.
 
-    timing (N, C), if given: how each of C uncertain command times moves each predicted sample
-    per standard deviation of that time (``_timing_sensitivity``); its share, J+ T T^T J+^T, is
-    added to the covariance: an error in the model's input the residual cannot show.
+    timing, if given: blocks T (N, c) of how each uncertain command time moves each predicted
+    sample per standard deviation of that time (``_timing_sensitivity``); their share,
+    J+ T T^T J+^T summed over the blocks, is added to the covariance: an error in the model's
+    input the residual cannot show.
     """
     n = len(resid)
     U, S, Vt = np.linalg.svd(J, full_matrices=False)
@@ -906,16 +907,17 @@ def _std_errors(J: np.ndarray, resid: np.ndarray, n_free: int, timing: np.ndarra
     long_run *= n / max(n - n_free, 1)                       # the degrees of freedom the fit used
     A = Vt[~blind].T / S[~blind]
     var = np.einsum("ij,jk,ik->i", A, long_run, A)
-    if timing is not None and timing.size:
-        var = var + np.sum((A @ (U[:, ~blind].T @ timing)) ** 2, axis=1)
+    for block in timing or ():
+        var = var + np.sum((A @ (U[:, ~blind].T @ block)) ** 2, axis=1)
     touched = np.any(np.abs(Vt[blind]) > 1e-6, axis=0) if np.any(blind) else np.zeros(J.shape[1], bool)
     return np.where(touched, math.inf, np.sqrt(np.maximum(var, 0.0)))
 
 
 def _timing_sensitivity(data: FlightData, values: dict[str, float], fx: Fixed, grid: "_Grid", ok: np.ndarray,
-                        sigma_s: float) -> np.ndarray:
-    """How much each thrust change's uncertain time moves each predicted sample: (N, C), per
-    sigma_s of that time.
+                        sigma_s: float, block_elements: int = 2_000_000):
+    """How much each thrust change's uncertain time moves each predicted sample, per sigma_s of
+    that time: (N, c) blocks of the C changes, at most block_elements each (a long log has
+    thousands of changes: the whole (N, C) matrix would not fit in memory).
 
     The log has the time each command was sent, not when the thrusters took it: the autopilot
     applies it at its next loop (ArduSub: 400 Hz), after the link's own jitter.  A change from
@@ -925,12 +927,12 @@ def _timing_sensitivity(data: FlightData, values: dict[str, float], fx: Fixed, g
     Ballast changes are left out: few, and their water moves the depth over seconds.
     """
     if sigma_s <= 0.0:
-        return np.zeros((int(np.sum(ok)), 0))
+        return []
     dt = grid.dt
     F = thrust_n(grid.pwm, fx.dead_band_pct, values["thrust_up_n_per_pct"], values["thrust_down_n_per_pct"])
     j = np.flatnonzero(np.diff(F) != 0) + 1
     if len(j) == 0:
-        return np.zeros((int(np.sum(ok)), 0))
+        return []
     _, lagged = _heave_terms(values["mass_kg"], max(values["damping_n_s_m"], 1e-6), values["thruster_lag_s"])
     pulse = np.zeros(len(grid.t) + 1)
     pulse[0] = 1.0 / dt                           # a unit impulse, spread over the first step
@@ -938,8 +940,9 @@ def _timing_sensitivity(data: FlightData, values: dict[str, float], fx: Fixed, g
     lag_grid = dt * np.arange(len(h))
     tau = (data.t_s - data.sample_age_s - values["delay_s"])[ok]
     c = (F[j - 1] - F[j]) * sigma_s
-    lags = tau[:, None] - grid.t[j][None, :]
-    return np.interp(lags, lag_grid, h, left=0.0) * c[None, :]
+    step = max(1, block_elements // max(len(tau), 1))
+    return (np.interp(tau[:, None] - grid.t[j[i:i + step]][None, :], lag_grid, h, left=0.0) * c[None, i:i + step]
+            for i in range(0, len(j), step))
 
 
 def identify(data: FlightData, template: VehicleParams | None = None, anchor: str = "thrust_down_n_per_pct",

@@ -381,3 +381,22 @@ def test_the_tlog_mapping_is_read_from_the_daemon_config_it_was_flown_with(tmp_p
     assert (m.depth_source, m.thruster_channel, m.above_neutral, m.ballast_method, m.servo) == \
         ("GLOBAL_POSITION_INT", 5, "down", "servo", 11)
     assert m.valve_relay == TlogMap().valve_relay and m.surface_pressure_hpa == TlogMap().surface_pressure_hpa
+
+
+def test_the_timing_term_comes_in_blocks_that_add_up_to_the_whole():
+    """A long log has thousands of thrust changes: the (samples x changes) sensitivity is built a
+    block at a time, and any blocking gives the same columns."""
+    from sim.fit import _Grid, _timing_sensitivity, thrust_n
+    vp = VEHICLES["medium-asymmetric"]
+    t, z, p, b, _ = fly(vp, ballast=False)
+    data = data_of(t, z, p, b)
+    res = identify(data, VehicleParams(), anchor_value=vp.thrust_down_gain_n_per_pct)
+    ok = np.isfinite(data.depth_m)
+    whole = list(_timing_sensitivity(data, res.values, res.fixed, _Grid(data), ok, 1e-3, block_elements=10**9))
+    small = list(_timing_sensitivity(data, res.values, res.fixed, _Grid(data), ok, 1e-3, block_elements=5000))
+    assert len(whole) == 1 and len(small) > 10
+    assert np.array_equal(np.hstack(small), whole[0])
+    v = res.values                                   # one column per change of the thrust force
+    force = thrust_n(p, res.fixed.dead_band_pct, v["thrust_up_n_per_pct"], v["thrust_down_n_per_pct"])
+    assert whole[0].shape == (int(ok.sum()), int(np.count_nonzero(np.diff(force) != 0)))
+    assert np.abs(whole[0]).max() > 0.0
