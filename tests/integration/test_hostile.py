@@ -421,9 +421,10 @@ def _summaries(procs):
 
 @pytest.mark.integration
 @pytest.mark.timing                   # it judges the loop's lateness after the flood: run alone
+# The ground-station link's random flood is left to test_junk_never_takes_a_ground_station_place,
+# which does it deterministically; its packed flood is here.
 @pytest.mark.parametrize("link, senders, kind", [("udpin", 256, "random"), ("udpin", 1, "random"),
-                                                 ("udpout", 1, "random"), ("gcs", 256, "random"),
-                                                 ("gcs", 4, "packed")])
+                                                 ("udpout", 1, "random"), ("gcs", 4, "packed")])
 def test_a_junk_flood_changes_nothing_and_the_loop_is_itself_a_second_after(procs, tmp_path, link, senders, kind):
     b, port = _pair(procs, tmp_path, link)
     socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(senders)]
