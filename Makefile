@@ -31,7 +31,7 @@ test: $(STAMP)
 	$(PY) -m pytest -q -n $(TEST_WORKERS) -m 'not timing and not e2e'
 
 # Commission, identify and design end to end through the daemon and the simulated vehicle on its own
-# clock at 2x (about 2.5 minutes, alone on a quiet machine: its command timing is the machine's);
+# clock at 2x (alone on a quiet machine: its command timing is the machine's);
 # make test flies the same chain in lockstep.
 test-e2e: $(STAMP)
 	$(PY) -m pytest -q -m e2e

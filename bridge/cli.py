@@ -27,9 +27,10 @@ def checked_config(args, take_lock: bool = False):
     directory, the trace and stats files, the signing key, the endpoints).
     A config one of them refuses, the other refuses with the same message.
 
-    With ``take_lock`` (`run`) the vehicle's instance lock is taken between the
-    two, and (config, lock) returned: a second daemon on a udpin link is told
-    who holds the vehicle (exit 4), not that its port is in use (exit 3).
+    Returns (config, lock).  With ``take_lock`` (`run`, `commission`) the
+    vehicle's instance lock is taken between the two, so a second daemon on a
+    udpin link is told who holds the vehicle (exit 4), not that its port is in
+    use (exit 3); without it the lock is None.
     """
     from .daemon_config import DaemonConfig, check_run
     cfg = DaemonConfig(args.config)
@@ -44,7 +45,7 @@ def checked_config(args, take_lock: bool = False):
         if lock is not None:
             lock.release()
         raise
-    return (cfg, lock) if take_lock else cfg
+    return cfg, lock
 
 
 def cmd_run(args) -> int:
@@ -59,21 +60,10 @@ def cmd_run(args) -> int:
     return d.run()
 
 
-def commission_config(args, take_lock: bool):
-    """The config, the plan and the instance lock (None without take_lock) of `depth-bridge
-    commission`: run's checks with the lock taken as run takes it, then the [commission] section
-    (with the keys of --plan FILE in place of the config's), checked against the rest of the config."""
+def commission_plan(args, cfg):
+    """The plan of `depth-bridge commission`: the [commission] section (with the keys of --plan FILE in
+    place of the config's), checked against the rest of the config."""
     from .commission import plan_from_config
-    cfg, lock = checked_config(args, take_lock=True) if take_lock else (checked_config(args), None)
-    try:
-        return (*_commission_plan(args, cfg, plan_from_config), lock)
-    except BaseException:
-        if lock is not None:
-            lock.release()
-        raise
-
-
-def _commission_plan(args, cfg, plan_from_config):
     src = str(args.config)
     if args.plan:
         from .common.config import load_toml, validate
@@ -83,16 +73,16 @@ def _commission_plan(args, cfg, plan_from_config):
         checked = validate(doc, (COMMISSION,), str(args.plan))["commission"]
         cfg.raw["commission"].update({k: checked[k] for k in given})
         src = f"{args.config} with --plan {args.plan}"
-    return cfg, plan_from_config(cfg, src)
+    return plan_from_config(cfg, src)
 
 
 def cmd_commission(args) -> int:
-    cfg, plan, lock = commission_config(args, take_lock=not args.show_plan)
+    cfg, lock = checked_config(args, take_lock=not args.show_plan)
     try:
-        return _commission(args, cfg, plan, lock)
+        return _commission(args, cfg, commission_plan(args, cfg), lock)
     except BaseException:
         if lock is not None:
-            lock.release()          # a daemon that was built holds it and releases it itself
+            lock.release()          # idempotent: a daemon that was built releases it itself too
         raise
 
 
@@ -160,7 +150,7 @@ def _plot_flight(jsonl_files: list[str], path: str, cm) -> None:
 
 
 def cmd_check(args) -> int:
-    cfg = checked_config(args)
+    cfg, _ = checked_config(args)
     if cfg.can_map is not None:                 # the CAN bus: opened (handshake included) and closed again
         from .common.can_bus import bus_config, open_bus
         from .common.errors import CanBusError

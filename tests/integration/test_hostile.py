@@ -366,8 +366,8 @@ def _pair(procs, tmp_path, link):
     return b, _udp_ports_of(b.pid)[0]
 
 
-def _udp_ports_of(pid):
-    """The local ports of a process's UDP sockets (from /proc: its fds' inodes in /proc/net/udp)."""
+def _socket_inodes(pid) -> set[str]:
+    """The inodes of a process's sockets (its fds in /proc), as /proc/net/udp names them."""
     inodes = set()
     for fd in os.listdir(f"/proc/{pid}/fd"):
         try:
@@ -376,6 +376,12 @@ def _udp_ports_of(pid):
             continue
         if target.startswith("socket:["):
             inodes.add(target[8:-1])
+    return inodes
+
+
+def _udp_ports_of(pid):
+    """The local ports of a process's UDP sockets (from /proc: its fds' inodes in /proc/net/udp)."""
+    inodes = _socket_inodes(pid)
     ports = []
     with open("/proc/net/udp") as f:
         for line in f.readlines()[1:]:
@@ -469,14 +475,7 @@ def test_a_junk_flood_changes_nothing_and_the_loop_is_itself_a_second_after(proc
 
 def _udp_drops_of(pid):
     """Datagrams the kernel dropped on a process's UDP sockets (a full receive buffer): /proc/net/udp."""
-    inodes = set()
-    for fd in os.listdir(f"/proc/{pid}/fd"):
-        try:
-            target = os.readlink(f"/proc/{pid}/fd/{fd}")
-        except OSError:
-            continue
-        if target.startswith("socket:["):
-            inodes.add(target[8:-1])
+    inodes = _socket_inodes(pid)
     with open("/proc/net/udp") as f:
         return sum(int(cols[12]) for cols in (line.split() for line in f.readlines()[1:]) if cols[9] in inodes)
 
